@@ -1,0 +1,57 @@
+# ArborSeg: the two commands. Both set up everything they need, idempotently.
+#   make demo   replay the bundled recording through the stream graph and print the stats
+#   make test   the whole test suite (what CI runs)
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip --disable-pip-version-check -q
+# apt packages the tests need: EGL/Mesa for the headless renderer, chromium for the browser test
+APT_TEST := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 chromium
+TORCH := torch==2.13.0
+MAVPROXY := MAVProxy==1.8.75
+
+.PHONY: demo test venv venv-test apt-test clean bench
+
+$(VENV)/bin/python:
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --upgrade "pip>=24" "setuptools>=68" wheel
+
+# Core install: refreshed only when pyproject.toml changes.
+$(VENV)/.stamp-core: pyproject.toml | $(VENV)/bin/python
+	$(PIP) install -e .
+	touch $@
+
+$(VENV)/.stamp-test: pyproject.toml $(VENV)/.stamp-core
+	$(PIP) install "$(TORCH)"
+	$(PIP) install -e ".[dev,train,sim]" "$(TORCH)"
+	$(PIP) install --no-deps "$(MAVPROXY)"
+	touch $@
+
+venv: $(VENV)/.stamp-core
+venv-test: $(VENV)/.stamp-test apt-test
+
+apt-test:
+	@missing=$$(for p in $(APT_TEST); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing apt packages: $$missing"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing) >/dev/null \
+	      || { echo "apt-get install failed for: $$missing"; exit 1; }; \
+	  else \
+	    echo "NOTE: not root; these apt packages are missing and the tests that need them will skip: $$missing"; \
+	    echo "      install them with: sudo apt-get install $$missing"; \
+	  fi; \
+	fi
+
+demo: venv
+	$(VENV)/bin/arborseg demo
+
+test: venv-test
+	$(PY) -m pytest -q
+
+bench: venv
+	$(VENV)/bin/arborseg bench pipeline
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

@@ -1,0 +1,43 @@
+"""Benchmarks behind `arborseg bench NAME`. Each module has add_arguments(p) and run(args) -> dict.
+
+Every result carries at least name, median_ms, p99_ms and fps. Figures are medians over
+repeated runs; where a baseline makes sense it is measured in the same process and the
+ratio reported, because these machines are noisy.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
+}
+
+
+def timings_ms(fn, repeat: int, warmup: int = 2) -> np.ndarray:
+    for _ in range(warmup):
+        fn()
+    out = np.empty(repeat)
+    for i in range(repeat):
+        t = time.perf_counter_ns()
+        fn()
+        out[i] = (time.perf_counter_ns() - t) / 1e6
+    return out
+
+
+def stats(name: str, samples_ms, **extra) -> dict:
+    a = np.asarray(samples_ms, dtype=np.float64)
+    med = float(np.median(a))
+    return {"name": name, "median_ms": med, "p99_ms": float(np.percentile(a, 99)),
+            "fps": 1000.0 / med if med > 0 else None, "n": int(a.size), **extra}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size: expected WxH such as 512x424, got {text!r}") from None
+    if w < 8 or h < 8:
+        raise ValueError(f"--size: too small: {text}")
+    return w, h

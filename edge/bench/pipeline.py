@@ -1,0 +1,145 @@
+"""`arborseg bench pipeline`: frames through the runner.
+
+Two measurements in one process:
+1. runner overhead: frames already in memory, paced so the mailboxes stay short, through
+   three pass-through stages into a null sink; overhead per frame = capture-to-chain-end
+   time minus the time spent inside the source and the stages (i.e. mailbox hand-offs,
+   thread wake-ups, bookkeeping);
+2. replay -> recorder: a recording of analytic-scene frames replayed as fast as possible
+   into the recorder sink (PNG decode + encode + writes), threaded.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import parse_size, stats
+
+
+class MemorySource:
+    ROLE = "source"
+    live = False
+
+    def __init__(self, frames, count: int, fps: float = 0.0) -> None:
+        self.frames, self.count, self.fps = frames, count, fps
+
+    def open(self, ctx) -> None:
+        self.k = 0
+        self.t0 = time.monotonic()
+
+    def read(self):
+        from ..frame import Frame
+
+        if self.k >= self.count:
+            return None
+        if self.fps:
+            delay = self.t0 + self.k / self.fps - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        f = self.frames[self.k % len(self.frames)]
+        out = Frame.create(seq=self.k, source_id="memory", intrinsics=f.intrinsics, rgb=f.rgb, depth=f.depth,
+                           gt_labels=f.gt_labels, gravity=f.gravity)
+        self.k += 1
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+class PassThrough:
+    ROLE = "stage"
+
+    def open(self, ctx) -> None:
+        pass
+
+    def process(self, frame):
+        return frame
+
+    def close(self) -> None:
+        pass
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--size", default="512x424", help="frame size WxH (default 512x424)")
+    p.add_argument("--frames", type=int, default=300, help="frames per measurement (default 300)")
+    p.add_argument("--unique", type=int, default=8, help="distinct scene frames rendered (default 8)")
+
+
+def make_frames(w: int, h: int, n: int):
+    from ..stages.scene import AnalyticSceneSource, SceneConfig
+    from ..stage import StageContext
+
+    src = AnalyticSceneSource(SceneConfig(width=w, height=h, frames=n))
+    src.open(StageContext("scene"))
+    return [src.read() for _ in range(n)]
+
+
+def overhead(frames, count: int, mode: str) -> dict:
+    from ..runner import Graph, GraphOptions, GraphRunner
+    from ..stages.null import NullSink
+
+    names = ["a", "b", "c"]
+    g = Graph(source=("memory", MemorySource(frames, count, fps=200.0 if mode == "threaded" else 0.0)),
+              stages=[(n, PassThrough()) for n in names], sinks=[("null", NullSink())])
+    r = GraphRunner(g, GraphOptions(mode=mode))
+    per_frame: list[float] = []
+    # The sink sees each frame's marks: (start, end) of the source read and every stage.
+    sink = g.sinks[0][1]
+    consume = sink.consume
+
+    def consume_and_measure(frame):
+        t_end = max(e for _, e in frame.marks.values())
+        inside = sum(e - s for s, e in frame.marks.values())
+        start = frame.marks["memory"][0]
+        per_frame.append((t_end - start - inside) / 1e6)
+        consume(frame)
+
+    sink.consume = consume_and_measure
+    r.run()
+    a = np.asarray(per_frame[5:])
+    hops = len(names) + 1
+    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "per_hop_ms": float(np.median(a)) / hops}
+
+
+def run(args) -> dict:
+    from ..recording import RecordingWriter
+    from ..runner import Graph, GraphOptions, GraphRunner
+    from ..stages.recorded import RecordedConfig, RecordedSource
+    from ..stages.recorder import RecorderConfig, RecorderSink
+
+    w, h = parse_size(args.size)
+    frames = make_frames(w, h, args.unique)
+    ov_t = overhead(frames, args.frames, "threaded")
+    ov_s = overhead(frames, args.frames, "sequential")
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Path(tmp) / "in"
+        with RecordingWriter(rec, frames[0].intrinsics) as wr:
+            for i in range(args.frames):
+                # a fresh file per frame, as a real recording has
+                wr.write(dataclasses.replace(frames[i % len(frames)], seq=i))
+        g = Graph(source=("recorded", RecordedSource(RecordedConfig(path=str(rec)))), stages=[],
+                  sinks=[("recorder", RecorderSink(RecorderConfig(out=str(Path(tmp) / "out"))))])
+        s = GraphRunner(g, GraphOptions(mode="threaded")).run()
+    rec_sink = s["stages"]["recorder"]
+    src = s["stages"]["recorded"]
+    return stats(
+        "pipeline",
+        [rec_sink["p50_ms"]],
+        size=f"{w}x{h}",
+        frames=s["frames"],
+        median_ms=rec_sink["e2e_p50_ms"],
+        p99_ms=rec_sink["e2e_p99_ms"],
+        fps=s["fps"],
+        replay_read_p50_ms=src["p50_ms"],
+        recorder_write_p50_ms=rec_sink["p50_ms"],
+        runner_overhead_threaded_median_ms=ov_t["median_ms"],
+        runner_overhead_threaded_p99_ms=ov_t["p99_ms"],
+        runner_overhead_per_hop_ms=ov_t["per_hop_ms"],
+        runner_overhead_sequential_median_ms=ov_s["median_ms"],
+        note="median_ms/p99_ms: capture->recorder-done latency of replay->recorder (queueing included); "
+        "runner_overhead_*: per frame, source->3 pass-through stages->sink, time outside stage code",
+    )

@@ -1,0 +1,104 @@
+"""Pieces shared by the verbs that run a graph: config loading, signals, status line."""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from contextlib import contextmanager
+
+from ..config import ConfigError, instantiate, load_config
+from ..metrics import GraphMetrics, format_table
+
+
+def add_config_args(p) -> None:
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the embedded default config)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                   help="override a config key; repeatable (e.g. --set recorded.loop=true)")
+
+
+def add_run_args(p) -> None:
+    p.add_argument("--frames", type=int, metavar="N", help="stop after N source frames")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--json", action="store_true", help="print a JSON summary at exit (and nothing else on stdout)")
+    p.add_argument("--quiet", action="store_true", help="no stats table at exit")
+
+
+def error(msg: str) -> None:
+    print(f"arborseg: error: {msg}", file=sys.stderr)
+
+
+def load_or_report(path, overrides):
+    try:
+        return load_config(path, overrides)
+    except ConfigError as exc:
+        error(str(exc))
+        return None
+
+
+@contextmanager
+def stop_on_signals(runner):
+    """SIGINT/SIGTERM ask the runner to stop gracefully (a second one stops at once)."""
+
+    def handler(signum, frame):
+        runner.request_stop()
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+class StatusLine:
+    """A live one-line status on a TTY (stderr): frames, fps, drops, latency."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.shown = False
+
+    def __call__(self, m: GraphMetrics) -> None:
+        if not self.enabled:
+            return
+        s = m.summary()
+        fps = "-" if s["fps"] is None else f"{s['fps']:.1f}"
+        lat = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.1f}"
+        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {s['drops']}  latency p50 {lat} ms")
+        sys.stderr.flush()
+        self.shown = True
+
+    def done(self) -> None:
+        if self.shown:
+            sys.stderr.write("\n")
+
+
+def run_graph(cfg, args) -> int:
+    """Build, run and report a graph; the exit status of `run` and `record`."""
+    from ..runner import GraphError, GraphOptions, GraphRunner
+
+    g = cfg.graph
+    opts = GraphOptions(mode=g.mode, policy=g.policy, queue_size=g.queue_size, max_frames=args.frames,
+                        duration_s=args.duration, drain_timeout_s=g.drain_timeout_s)
+    try:
+        runner = GraphRunner(instantiate(cfg), opts)
+    except (ValueError, TypeError) as exc:
+        error(str(exc))
+        return 2
+    status = StatusLine(enabled=sys.stderr.isatty() and not args.json)
+    rc = 0
+    summary = None
+    with stop_on_signals(runner):
+        try:
+            summary = runner.run(on_tick=status)
+        except GraphError as exc:
+            status.done()
+            error(str(exc))
+            summary = runner.metrics.summary()
+            summary["error"] = {"stage": exc.stage, "message": str(exc)}
+            rc = 1
+    status.done()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif not args.quiet and summary is not None:
+        print(format_table(summary))
+    return rc

@@ -1,0 +1,85 @@
+"""`arborseg VERB ...` — the one command line.
+
+Verbs import their heavy dependencies only when they run: `arborseg run` starts without
+torch, and `--help` of any verb imports nothing heavy. Verbs of the training and sim
+packages plug in through the ``arborseg.verbs`` entry-point group, so edge never imports
+them; a plug-in module is loaded only when its verb is named.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib import metadata
+
+from .. import __version__
+
+CORE_VERBS = {
+    "run": ("edge.cli.run_cmd", "run a stream graph from a config"),
+    "record": ("edge.cli.record_cmd", "record a source into a recording directory"),
+    "validate": ("edge.cli.validate_cmd", "check a config file without running it"),
+    "bench": ("edge.cli.bench_cmd", "benchmarks: print timing figures (--json for one JSON object)"),
+    "demo": ("edge.cli.demo_cmd", "replay the bundled recording through the default graph"),
+}
+# Core verbs that other issues add live in edge too; listed here as they land.
+EXTRA_CORE = {}
+
+
+def _plugin_verbs() -> dict[str, metadata.EntryPoint]:
+    try:
+        eps = metadata.entry_points(group="arborseg.verbs")
+    except Exception:  # noqa: BLE001 - a broken install must not break the core verbs
+        return {}
+    return {ep.name: ep for ep in eps}
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    import importlib
+
+    p = argparse.ArgumentParser(
+        prog="arborseg",
+        description="ArborSeg: live tree-part segmentation from RGB-D. See README.md.",
+    )
+    p.add_argument("--version", action="version", version=f"arborseg {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = p.add_subparsers(dest="verb", metavar="VERB")
+    verbs = {**CORE_VERBS, **EXTRA_CORE}
+    plugins = _plugin_verbs()
+    for name, (mod, helptext) in verbs.items():
+        if only is None or only == name:
+            importlib.import_module(mod).register(sub)
+        else:
+            sub.add_parser(name, help=helptext, add_help=False)
+    for name, ep in sorted(plugins.items()):
+        if name in verbs:
+            continue
+        if only == name:
+            try:
+                ep.load()(sub)
+            except ImportError as exc:
+                sub.add_parser(name, help=f"unavailable: {exc}")
+        else:
+            sub.add_parser(name, help=f"({ep.value.split(':')[0]}) run 'arborseg {name} --help'", add_help=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    import logging
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verb = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(only=verb)
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0 if args.verb is None else 2
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

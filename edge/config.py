@@ -1,0 +1,234 @@
+"""Graph configuration: TOML keyed by stage name, validated before anything runs.
+
+    [graph]                      # which stages, in which order
+    source = "recorded"
+    stages = ["cleanup", "hha"]
+    sinks  = ["recorder"]
+
+    [recorded]                   # one table per stage; its keys are the stage's Config fields
+    path = "data/demo"
+
+    [overlay_out]                # a second instance of a kind: name it and give its kind
+    kind = "recorder"
+
+Every stage class declares a dataclass ``Config``; its fields (with type annotations
+and defaults) are the schema. An unknown table or key, or a value of the wrong type, is
+a ConfigError that names the key path. ``--set stage.key=value`` overrides any key;
+values are parsed as TOML literals (``true``, ``3``, ``"x"``, ``[1, 2]``) and fall back to
+a plain string.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .registry import KINDS, resolve
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message starts with the key path."""
+
+
+@dataclass
+class GraphConfig:
+    source: str = "recorded"
+    stages: list[str] = field(default_factory=list)
+    sinks: list[str] = field(default_factory=list)
+    #: threaded: a thread per stage; sequential: one thread, deterministic
+    mode: str = "threaded"
+    #: auto = latest for live sources, block (lossless) for replay
+    policy: str = "auto"
+    queue_size: int = 4
+    drain_timeout_s: float = 10.0
+
+
+@dataclass
+class StageSpec:
+    name: str
+    kind: str
+    cls: type
+    config: Any
+
+
+@dataclass
+class PipelineConfig:
+    graph: GraphConfig
+    stages: dict[str, StageSpec]  # every table in the file, by name
+    raw: dict[str, Any]
+
+    def spec(self, name: str) -> StageSpec:
+        return self.stages[name]
+
+
+def default_config_text() -> str:
+    return resources.files("edge").joinpath("default.toml").read_text()
+
+
+def parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``stage.key=value`` strings to a raw config dict (copied)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected stage.key=value")
+        path, value = item.split("=", 1)
+        parts = path.strip().split(".")
+        if len(parts) != 2 or not all(parts):
+            raise ConfigError(f"--set {item!r}: the key must be stage.key, got {path!r}")
+        table, key = parts
+        out.setdefault(table, {})
+        if not isinstance(out[table], dict):
+            raise ConfigError(f"{table}: expected a table")
+        out[table][key] = parse_value(value.strip())
+    return out
+
+
+def _check_type(where: str, value: Any, tp: Any) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _check_type(where, value, a)
+            except ConfigError:
+                pass
+        raise ConfigError(f"{where}: expected {_tname(tp)}, got {type(value).__name__} {value!r}")
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list of {_tname(args[0]) if args else 'values'}, got {type(value).__name__} {value!r}")
+        return [_check_type(f"{where}[{i}]", v, args[0]) for i, v in enumerate(value)] if args else value
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {type(value).__name__} {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {type(value).__name__} {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp is str:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)  # --set x.name=123 means the string "123"
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
+        return value
+    return value
+
+
+def _tname(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def build_dataclass(where: str, cls: type, table: dict[str, Any], ignore: tuple[str, ...] = ()) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in table.items():
+        if key in ignore:
+            continue
+        if key not in fields:
+            known = ", ".join(sorted(fields)) or "none"
+            raise ConfigError(f"{where}.{key}: unknown key (known keys: {known})")
+        kwargs[key] = _check_type(f"{where}.{key}", value, hints[key])
+    try:
+        obj = cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    check = getattr(obj, "validate", None)
+    if check is not None:
+        try:
+            check()
+        except ValueError as exc:
+            raise ConfigError(f"{where}.{exc}") from None
+    return obj
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None, text: str | None = None) -> PipelineConfig:
+    """Read (or take the embedded default), apply overrides, validate; import no heavy module."""
+    if text is None:
+        if path is None:
+            text = default_config_text()
+            where = "default config"
+        else:
+            p = Path(path)
+            try:
+                text = p.read_text()
+            except FileNotFoundError:
+                raise ConfigError(f"{p}: config file not found") from None
+            where = str(p)
+    else:
+        where = "config"
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML: {exc}") from None
+    raw = apply_overrides(raw, overrides or [])
+    if not isinstance(raw.get("graph", {}), dict):
+        raise ConfigError("graph: expected a table")
+    graph = build_dataclass("graph", GraphConfig, raw.get("graph", {}))
+    if graph.mode not in ("threaded", "sequential"):
+        raise ConfigError(f"graph.mode: expected 'threaded' or 'sequential', got {graph.mode!r}")
+    if graph.policy not in ("auto", "latest", "block"):
+        raise ConfigError(f"graph.policy: expected 'auto', 'latest' or 'block', got {graph.policy!r}")
+    if graph.queue_size < 1:
+        raise ConfigError(f"graph.queue_size: must be >= 1, got {graph.queue_size}")
+    stages: dict[str, StageSpec] = {}
+    used = [graph.source] + graph.stages + graph.sinks
+    names = [k for k in raw if k != "graph"] + [n for n in used if n not in raw]
+    for name in names:
+        table = raw.get(name, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{name}: expected a table of stage settings, got {type(table).__name__}")
+        kind = table.get("kind", name)
+        if kind not in KINDS:
+            raise ConfigError(f"{name}: unknown stage kind {kind!r} (known: {', '.join(sorted(KINDS))})")
+        cls = resolve(kind)
+        cfg = build_dataclass(name, cls.Config, table, ignore=("kind",))
+        stages[name] = StageSpec(name=name, kind=kind, cls=cls, config=cfg)
+    for role, lst in (("source", [graph.source]), ("stage", graph.stages), ("sink", graph.sinks)):
+        for i, n in enumerate(lst):
+            r = getattr(stages[n].cls, "ROLE", None)
+            key = "graph.source" if role == "source" else f"graph.{role}s[{i}]"
+            if r != role:
+                raise ConfigError(f"{key}: '{n}' (kind {stages[n].kind}) is a {r}, not a {role}")
+    if len(set(used)) != len(used):
+        raise ConfigError(f"graph: a stage name is used twice in {used}")
+    return PipelineConfig(graph=graph, stages=stages, raw=raw)
+
+
+def instantiate(cfg: PipelineConfig):
+    """Build the Graph (stage objects) from a validated config. Heavy imports happen in open()."""
+    from .runner import Graph
+
+    def make(name):
+        s = cfg.stages[name]
+        return (name, s.cls(s.config))
+
+    return Graph(
+        source=make(cfg.graph.source),
+        stages=[make(n) for n in cfg.graph.stages],
+        sinks=[make(n) for n in cfg.graph.sinks],
+    )
+

@@ -1,0 +1,145 @@
+"""Metrics the runner keeps for every stage and edge: latency percentiles, fps, drops.
+
+Pure bookkeeping, thread-safe; no stage writes here directly except through
+StageContext.count, which the runner routes to the stage's counters.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Enough samples for a stable p99 without unbounded growth on a 10-minute soak.
+WINDOW = 4096
+
+
+def percentile_ms(samples_ns: collections.deque[int] | list[int], q: float) -> float | None:
+    if not samples_ns:
+        return None
+    return float(np.percentile(np.fromiter(samples_ns, dtype=np.float64, count=len(samples_ns)), q)) / 1e6
+
+
+@dataclass
+class StageMetrics:
+    name: str
+    kind: str  # source | stage | sink
+    frames: int = 0
+    dropped_by_stage: int = 0  # process() returned None
+    latency_ns: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=WINDOW))
+    first_ns: int | None = None
+    last_ns: int | None = None
+    counters: dict[str, int] = field(default_factory=dict)
+    # sinks only: capture -> this sink done
+    e2e_ns: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=WINDOW))
+
+    def record(self, start_ns: int, end_ns: int) -> None:
+        self.frames += 1
+        self.latency_ns.append(end_ns - start_ns)
+        if self.first_ns is None:
+            self.first_ns = end_ns
+        self.last_ns = end_ns
+
+    def fps(self) -> float | None:
+        if self.frames < 2 or self.first_ns is None or self.last_ns is None or self.last_ns <= self.first_ns:
+            return None
+        return (self.frames - 1) / ((self.last_ns - self.first_ns) / 1e9)
+
+
+class GraphMetrics:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.stages: dict[str, StageMetrics] = {}
+        self.edges: dict[str, object] = {}  # name -> Mailbox (drops read live)
+        self.e2e_ns: collections.deque[int] = collections.deque(maxlen=WINDOW)  # capture -> end of stage chain
+        self.started_ns = time.monotonic_ns()
+        self.finished_ns: int | None = None
+        self.frames_out = 0
+
+    def add_stage(self, name: str, kind: str) -> StageMetrics:
+        m = StageMetrics(name=name, kind=kind)
+        self.stages[name] = m
+        return m
+
+    def counter(self, stage: str):
+        m = self.stages[stage]
+
+        def count(key: str, n: int = 1) -> None:
+            with self._lock:
+                m.counters[key] = m.counters.get(key, 0) + n
+
+        return count
+
+    def chain_done(self, t_capture_ns: int, end_ns: int) -> None:
+        """A frame left the last stage (before the fan-out to sinks)."""
+        with self._lock:
+            self.e2e_ns.append(end_ns - t_capture_ns)
+            self.frames_out += 1
+
+    def sink_done(self, sink: str, t_capture_ns: int, end_ns: int) -> None:
+        self.stages[sink].e2e_ns.append(end_ns - t_capture_ns)
+
+    def drops(self) -> int:
+        return sum(getattr(mb, "drops", 0) for mb in self.edges.values())
+
+    def elapsed_s(self) -> float:
+        end = self.finished_ns or time.monotonic_ns()
+        return (end - self.started_ns) / 1e9
+
+    def summary(self) -> dict:
+        with self._lock:
+            stages = {}
+            for name, m in self.stages.items():
+                stages[name] = {
+                    "kind": m.kind,
+                    "frames": m.frames,
+                    "dropped_by_stage": m.dropped_by_stage,
+                    "p50_ms": percentile_ms(m.latency_ns, 50),
+                    "p99_ms": percentile_ms(m.latency_ns, 99),
+                    "fps": m.fps(),
+                    "counters": dict(m.counters),
+                }
+                if m.kind == "sink":
+                    stages[name]["e2e_p50_ms"] = percentile_ms(m.e2e_ns, 50)
+                    stages[name]["e2e_p99_ms"] = percentile_ms(m.e2e_ns, 99)
+            edges = {
+                name: {"policy": mb.policy, "capacity": mb.capacity, "drops": mb.drops, "max_depth": mb.max_depth}
+                for name, mb in self.edges.items()
+            }
+            el = self.elapsed_s()
+            return {
+                "frames": self.frames_out,
+                "elapsed_s": el,
+                "fps": self.frames_out / el if el > 0 else None,
+                "drops": sum(e["drops"] for e in edges.values()),
+                "latency_p50_ms": percentile_ms(self.e2e_ns, 50),
+                "latency_p99_ms": percentile_ms(self.e2e_ns, 99),
+                "stages": stages,
+                "edges": edges,
+            }
+
+
+def format_table(summary: dict) -> str:
+    """The stats table printed at the end of a run."""
+
+    def f(x, fmt="{:.2f}"):
+        return "-" if x is None else fmt.format(x)
+
+    rows = [("stage", "kind", "frames", "p50 ms", "p99 ms", "fps", "notes")]
+    for name, s in summary["stages"].items():
+        notes = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items()))
+        if s["dropped_by_stage"]:
+            notes = (notes + ", " if notes else "") + f"filtered={s['dropped_by_stage']}"
+        rows.append((name, s["kind"], str(s["frames"]), f(s["p50_ms"]), f(s["p99_ms"]), f(s["fps"], "{:.1f}"), notes))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    for name, e in summary["edges"].items():
+        lines.append(f"edge {name}: policy={e['policy']} capacity={e['capacity']} drops={e['drops']} max_depth={e['max_depth']}")
+    lines.append(
+        f"total: {summary['frames']} frames in {summary['elapsed_s']:.2f} s = {f(summary['fps'], '{:.1f}')} fps, "
+        f"capture->chain end p50 {f(summary['latency_p50_ms'])} ms p99 {f(summary['latency_p99_ms'])} ms, drops {summary['drops']}"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,21 @@
+"""Stage kinds by name. Modules are imported only when a config names their kind, and a
+stage module imports its heavy dependencies (onnxruntime, zenoh, depthai) in open(), so
+validating a config or printing --help stays fast and light.
+"""
+from __future__ import annotations
+
+import importlib
+
+KINDS: dict[str, str] = {
+    # sources
+    "recorded": "edge.stages.recorded:RecordedSource",
+    "scene": "edge.stages.scene:AnalyticSceneSource",
+    # sinks
+    "recorder": "edge.stages.recorder:RecorderSink",
+    "null": "edge.stages.null:NullSink",
+}
+
+
+def resolve(kind: str) -> type:
+    module, _, name = KINDS[kind].partition(":")
+    return getattr(importlib.import_module(module), name)

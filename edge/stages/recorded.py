@@ -1,0 +1,112 @@
+"""Source 'recorded': replays an arborseg recording or a TUM RGB-D sequence."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from ..frame import Frame
+from ..recording import open_recording
+from ..stage import StageContext
+
+
+@dataclass
+class RecordedConfig:
+    #: recording directory (arborseg format) or TUM sequence folder
+    path: str = ""
+    #: auto | arborseg | tum
+    format: str = "auto"
+    #: fast = as fast as the graph takes frames; realtime = paced by the recorded timestamps
+    rate: str = "fast"
+    #: speed factor for rate = realtime (2.0 = twice as fast)
+    speed: float = 1.0
+    #: start again at the end
+    loop: bool = False
+    #: skip frames whose files are bad (counted) instead of stopping
+    skip_bad: bool = False
+    #: TUM camera calibration: default | fr1 | fr2 | fr3
+    tum_camera: str = "default"
+
+    def validate(self) -> None:
+        if not self.path:
+            raise ValueError("path: a recording directory is required")
+        if self.rate not in ("fast", "realtime"):
+            raise ValueError(f"rate: expected 'fast' or 'realtime', got {self.rate!r}")
+        if self.format not in ("auto", "arborseg", "tum"):
+            raise ValueError(f"format: expected auto, arborseg or tum, got {self.format!r}")
+        if self.speed <= 0:
+            raise ValueError(f"speed: must be > 0, got {self.speed}")
+
+
+class RecordedSource:
+    """Replay is lossless and deterministic: same frames, same order, every run.
+
+    seq counts frames emitted (it keeps rising across loops); t_capture_ns is the host
+    time the frame entered the graph, so latencies measure this pipeline; t_wall_ns
+    keeps the recorded capture time.
+    """
+
+    ROLE = "source"
+    Config = RecordedConfig
+    live = False
+
+    def __init__(self, config: RecordedConfig) -> None:
+        self.cfg = config
+        self.reader = None
+
+    def open(self, ctx: StageContext) -> None:
+        self.ctx = ctx
+        self.reader = open_recording(self.cfg.path, self.cfg.format, skip_bad=self.cfg.skip_bad, tum_camera=self.cfg.tum_camera)
+        if len(self.reader) == 0 and not self.reader.bad:
+            raise ValueError(f"{self.cfg.path}: the recording holds no frames")
+        self._i = 0
+        self._seq = 0
+        self._bad_seen = len(self.reader.bad)
+        self._t0_rec: int | None = None
+        self._t0_host = 0
+        if self._bad_seen:
+            ctx.count("bad_frames", self._bad_seen)
+
+    def read(self) -> Frame | None:
+        r = self.reader
+        while True:
+            if self._i >= len(r):
+                if not self.cfg.loop or len(r) == 0:
+                    return None
+                self._i = 0
+                self._t0_rec = None
+            i = self._i
+            self._i += 1
+            try:
+                rec = r.load(i)
+            except Exception as exc:
+                if not self.cfg.skip_bad:
+                    raise
+                self.ctx.count("bad_frames", 1)
+                self.ctx.log.warning("skipping bad frame: %s", exc)
+                continue
+            break
+        f = rec.frame
+        if self.cfg.rate == "realtime":
+            if self._t0_rec is None:
+                self._t0_rec, self._t0_host = f.t_wall_ns, time.monotonic_ns()
+            due = self._t0_host + (f.t_wall_ns - self._t0_rec) / self.cfg.speed
+            delay = (due - time.monotonic_ns()) / 1e9
+            if delay > 0:
+                time.sleep(delay)
+        out = Frame.create(
+            seq=self._seq,
+            source_id=f.source_id,
+            intrinsics=f.intrinsics,
+            rgb=f.rgb,
+            depth=f.depth,
+            t_wall_ns=f.t_wall_ns,
+            gravity=f.gravity,
+            camera_height=f.camera_height,
+            pose=f.pose,
+            gt_labels=f.gt_labels,
+        )
+        self._seq += 1
+        return out
+
+    def close(self) -> None:
+        self.reader = None

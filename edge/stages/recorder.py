@@ -1,0 +1,68 @@
+"""Sink 'recorder': writes frames into a crash-safe recording (docs/recording-format.md)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..frame import Frame
+from ..recording import RecordingWriter
+from ..stage import StageContext
+
+
+@dataclass
+class RecorderConfig:
+    #: output directory
+    out: str = "out/recording"
+    #: store the predicted labels (frame.labels) in pred/
+    store_pred: bool = True
+    #: store ground truth (frame.gt_labels) in labels/
+    store_gt: bool = True
+    #: new = refuse an existing recording; append = continue it
+    mode: str = "new"
+    #: fsync every file (slower; survives power loss, not only a crash)
+    fsync: bool = False
+    #: PNG compression level 0-9
+    png_level: int = 1
+
+    def validate(self) -> None:
+        if self.mode not in ("new", "append"):
+            raise ValueError(f"mode: expected 'new' or 'append', got {self.mode!r}")
+        if not 0 <= self.png_level <= 9:
+            raise ValueError(f"png_level: expected 0..9, got {self.png_level}")
+
+
+class RecorderSink:
+    ROLE = "sink"
+    Config = RecorderConfig
+
+    def __init__(self, config: RecorderConfig) -> None:
+        self.cfg = config
+        self.writer: RecordingWriter | None = None
+
+    def open(self, ctx: StageContext) -> None:
+        self.ctx = ctx
+
+    def consume(self, frame: Frame) -> None:
+        if self.writer is None:
+            # The first frame tells the geometry of the recording.
+            self.writer = RecordingWriter(
+                self.cfg.out, frame.intrinsics, source_id=frame.source_id, mode=self.cfg.mode,
+                fsync=self.cfg.fsync, png_level=self.cfg.png_level,
+            )
+        if not self.cfg.store_gt and frame.gt_labels is not None:
+            frame = _without_gt(frame)
+        self.writer.write(frame, pred=frame.labels if self.cfg.store_pred else None)
+
+    def flush(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+def _without_gt(frame: Frame) -> Frame:
+    import dataclasses
+
+    return dataclasses.replace(frame, gt_labels=None)

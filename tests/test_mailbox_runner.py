@@ -1,0 +1,186 @@
+import threading
+import time
+
+import pytest
+
+from edge.mailbox import EOS, Mailbox
+from edge.runner import Graph, GraphError, GraphOptions, GraphRunner
+from edge.stages.null import NullSink
+
+
+def test_latest_drops_the_oldest_and_counts():
+    mb = Mailbox("e", capacity=2, policy="latest")
+    for i in range(5):
+        assert mb.put(i)
+    assert mb.drops == 3
+    assert [mb.get(), mb.get()] == [3, 4]
+
+
+def test_block_is_lossless_and_ordered():
+    mb = Mailbox("e", capacity=2, policy="block")
+    got = []
+
+    def consumer():
+        while (x := mb.get()) is not EOS:
+            got.append(x)
+            time.sleep(0.001)
+
+    t = threading.Thread(target=consumer)
+    t.start()
+    for i in range(200):
+        mb.put(i)
+    mb.put(EOS)
+    t.join(5)
+    assert got == list(range(200)) and mb.drops == 0
+
+
+def test_block_put_gives_up_when_stopped():
+    mb = Mailbox("e", capacity=1, policy="block")
+    mb.put(1)
+    stop = threading.Event()
+    threading.Timer(0.1, stop.set).start()
+    t0 = time.monotonic()
+    assert mb.put(2, stop=stop) is False
+    assert time.monotonic() - t0 < 2
+
+
+class ListSource:
+    ROLE = "source"
+
+    def __init__(self, frames, live=False, delay=0.0):
+        self.frames, self.live, self.delay = list(frames), live, delay
+
+    def open(self, ctx):
+        self.i = 0
+
+    def read(self):
+        if self.i >= len(self.frames):
+            return None
+        if self.delay:
+            time.sleep(self.delay)
+        self.i += 1
+        return self.frames[self.i - 1]
+
+    def close(self):
+        self.closed = True
+
+
+class Slow:
+    ROLE = "stage"
+
+    def __init__(self, s):
+        self.s = s
+
+    def open(self, ctx):
+        pass
+
+    def process(self, f):
+        time.sleep(self.s)
+        return f
+
+    def close(self):
+        pass
+
+
+class Boom(Slow):
+    def __init__(self, at):
+        self.at = at
+
+    def process(self, f):
+        if f.seq == self.at:
+            raise RuntimeError("kaboom")
+        return f
+
+
+class Collect(NullSink):
+    def __init__(self):
+        super().__init__()
+        self.seqs = []
+        self.flushed = 0
+
+    def consume(self, f):
+        self.seqs.append(f.seq)
+
+    def flush(self):
+        self.flushed += 1
+
+
+@pytest.mark.parametrize("mode", ["threaded", "sequential"])
+def test_replay_graph_is_lossless_and_ordered(frame_factory, mode):
+    frames = [frame_factory(i) for i in range(50)]
+    sink = Collect()
+    g = Graph(("src", ListSource(frames)), [("a", Slow(0)), ("b", Slow(0.001))], [("out", sink)])
+    s = GraphRunner(g, GraphOptions(mode=mode, queue_size=2)).run()
+    assert sink.seqs == list(range(50))
+    assert s["frames"] == 50 and s["drops"] == 0 and sink.flushed >= 1
+    assert s["stages"]["b"]["frames"] == 50 and s["stages"]["b"]["p50_ms"] >= 1.0
+
+
+def test_live_source_drops_at_the_slow_stage_and_counts(frame_factory):
+    frames = [frame_factory(i) for i in range(40)]
+    sink = Collect()
+    g = Graph(("cam", ListSource(frames, live=True, delay=0.001)), [("slow", Slow(0.02))], [("out", sink)])
+    s = GraphRunner(g, GraphOptions(queue_size=1)).run()
+    assert s["drops"] > 0
+    assert len(sink.seqs) + s["drops"] == 40
+    assert sink.seqs == sorted(sink.seqs) and sink.seqs[-1] == 39  # newest frame always gets through
+
+
+@pytest.mark.parametrize("mode", ["threaded", "sequential"])
+def test_stage_exception_stops_graph_and_names_stage(frame_factory, mode):
+    frames = [frame_factory(i) for i in range(1000)]
+    src = ListSource(frames)
+    sink = Collect()
+    g = Graph(("src", src), [("ok", Slow(0)), ("hha", Boom(at=5))], [("out", sink)])
+    t0 = time.monotonic()
+    with pytest.raises(GraphError, match="stage 'hha' failed: RuntimeError: kaboom") as ei:
+        GraphRunner(g, GraphOptions(mode=mode)).run()
+    assert ei.value.stage == "hha"
+    assert time.monotonic() - t0 < 10
+    assert src.i < 1000 and getattr(src, "closed", False)
+    assert sink.seqs == list(range(5))
+
+
+def test_stop_request_drains_and_flushes(frame_factory):
+    frames = [frame_factory(i % 5) for i in range(10_000)]
+    sink = Collect()
+    g = Graph(("src", ListSource(frames, delay=0.001)), [], [("out", sink)])
+    r = GraphRunner(g)
+    threading.Timer(0.3, r.request_stop).start()
+    s = r.run()
+    assert 0 < s["frames"] < 10_000 and sink.flushed == 1 and len(sink.seqs) == s["frames"]
+
+
+def test_open_failure_names_stage_and_closes_opened(frame_factory):
+    class BadOpen(Slow):
+        def open(self, ctx):
+            raise OSError("no device")
+
+    sink = Collect()
+    closed = []
+    sink.close = lambda: closed.append("out")
+    g = Graph(("src", ListSource([])), [("infer", BadOpen(0))], [("out", sink)])
+    with pytest.raises(GraphError, match="stage 'infer' failed: OSError: no device"):
+        GraphRunner(g).run()
+    assert closed == ["out"]
+
+
+def test_limits(frame_factory):
+    frames = [frame_factory(i) for i in range(100)]
+    sink = Collect()
+    s = GraphRunner(Graph(("src", ListSource(frames)), [], [("out", sink)]), GraphOptions(max_frames=7)).run()
+    assert sink.seqs == list(range(7)) and s["frames"] == 7
+
+
+def test_stage_counters_reach_the_summary(frame_factory):
+    class Counting(Slow):
+        def open(self, ctx):
+            self.ctx = ctx
+
+        def process(self, f):
+            self.ctx.count("fallback", 2)
+            return f
+
+    g = Graph(("src", ListSource([frame_factory(i) for i in range(3)])), [("c", Counting(0))], [("out", Collect())])
+    s = GraphRunner(g, GraphOptions(mode="sequential")).run()
+    assert s["stages"]["c"]["counters"] == {"fallback": 6}
