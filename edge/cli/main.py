@@ -52,14 +52,31 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     for name, ep in sorted(plugins.items()):
         if name in verbs:
             continue
+        module = ep.value.split(":")[0]
         if only == name:
             try:
                 ep.load()(sub)
-            except ImportError as exc:
-                sub.add_parser(name, help=f"unavailable: {exc}")
-        else:
-            sub.add_parser(name, help=f"({ep.value.split(':')[0]}) run 'arborseg {name} --help'", add_help=False)
+            except (ImportError, AttributeError) as exc:
+                sp = sub.add_parser(name, help=f"unavailable: {exc}")
+                sp.set_defaults(func=lambda a, exc=exc, m=module: _unavailable(m, exc))
+        elif _module_present(module):
+            sub.add_parser(name, help=f"({module}) see 'arborseg {name} --help'", add_help=False)
     return p
+
+
+def _module_present(module: str) -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ImportError:
+        return False
+
+
+def _unavailable(module: str, exc: BaseException) -> int:
+    print(f"arborseg: error: this verb needs {module}, which failed to import: {exc}\n"
+          f"  install the extras it needs, e.g. pip install 'arborseg[train,sim]'", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:

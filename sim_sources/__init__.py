@@ -1,0 +1,1 @@
+"""Synthetic data: procedural broadleaf trees rendered as RGB-D with labels."""

@@ -1,0 +1,1 @@
+"""Training: the paper's networks, training schedules, experiments and ONNX export (needs torch)."""
