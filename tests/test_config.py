@@ -1,0 +1,80 @@
+import pytest
+
+from edge.config import ConfigError, apply_overrides, load_config, parse_value
+
+from conftest import arborseg
+
+GOOD = """
+[graph]
+source = "recorded"
+sinks = ["recorder", "copy"]
+
+[recorded]
+path = "data/demo"
+loop = true
+
+[recorder]
+out = "out/x"
+
+[copy]
+kind = "recorder"
+out = "out/y"
+png_level = 3
+"""
+
+
+def test_good_config_and_defaults():
+    cfg = load_config(text=GOOD)
+    assert cfg.graph.sinks == ["recorder", "copy"] and cfg.graph.mode == "threaded"
+    assert cfg.spec("recorded").config.loop is True and cfg.spec("recorded").config.rate == "fast"
+    assert cfg.spec("copy").kind == "recorder" and cfg.spec("copy").config.png_level == 3
+
+
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        (GOOD.replace('out = "out/x"', 'outt = "out/x"'), r"^recorder.outt: unknown key \(known keys: .*out"),
+        (GOOD.replace("loop = true", 'loop = "yes"'), r"^recorded.loop: expected true or false, got str 'yes'"),
+        (GOOD.replace("png_level = 3", "png_level = 2.5"), r"^copy.png_level: expected an integer, got float"),
+        (GOOD.replace("png_level = 3", "png_level = 12"), r"^copy.png_level: expected 0..9"),
+        (GOOD + "\n[mystery]\nx = 1\n", r"^mystery: unknown stage kind 'mystery'"),
+        (GOOD.replace('source = "recorded"', 'source = "recorder"'), r"^graph.source: 'recorder' .* is a sink, not a source"),
+        (GOOD.replace("[graph]", "[graph]\nmode = 'fast'"), r"^graph.mode: expected 'threaded' or 'sequential'"),
+        (GOOD.replace("[graph]", "[graph]\nqueue = 3"), r"^graph.queue: unknown key"),
+        ("[graph\n", r"not valid TOML"),
+    ],
+)
+def test_config_errors_name_the_key(text, msg):
+    with pytest.raises(ConfigError, match=msg):
+        load_config(text=text)
+
+
+def test_overrides():
+    cfg = load_config(text=GOOD, overrides=["recorded.loop=false", "copy.png_level=5", "recorder.out=123", 'graph.sinks=["copy"]'])
+    assert cfg.spec("recorded").config.loop is False
+    assert cfg.spec("copy").config.png_level == 5
+    assert cfg.spec("recorder").config.out == "123"
+    assert cfg.graph.sinks == ["copy"]
+    with pytest.raises(ConfigError, match=r"--set 'nodot=1': the key must be stage.key"):
+        apply_overrides({}, ["nodot=1"])
+    with pytest.raises(ConfigError, match="recorded.speed: expected a number, got str"):
+        load_config(text=GOOD, overrides=["recorded.speed=fast"])
+    assert parse_value("[1, 2]") == [1, 2] and parse_value("hello world") == "hello world"
+
+
+def test_embedded_default_is_valid():
+    cfg = load_config()
+    assert cfg.graph.source == "recorded"
+
+
+def test_validate_cli(tmp_path):
+    good = tmp_path / "good.toml"
+    good.write_text(GOOD)
+    p = arborseg("validate", good)
+    assert p.returncode == 0 and "ok: recorded -> [recorder, copy]" in p.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GOOD.replace("loop = true", "lop = true"))
+    p = arborseg("validate", bad)
+    assert p.returncode == 2 and "recorded.lop: unknown key" in p.stderr
+    p = arborseg("validate", tmp_path / "nope.toml")
+    assert p.returncode == 2 and "nope.toml: config file not found" in p.stderr
