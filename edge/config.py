@@ -215,7 +215,16 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
                 raise ConfigError(f"{key}: '{n}' (kind {stages[n].kind}) is a {r}, not a {role}")
     if len(set(used)) != len(used):
         raise ConfigError(f"graph: a stage name is used twice in {used}")
-    return PipelineConfig(graph=graph, stages=stages, raw=raw)
+    pipeline = PipelineConfig(graph=graph, stages=stages, raw=raw)
+    # Cross-stage checks (a model bundle against the encoding stage before it, ...).
+    for name in used:
+        hook = getattr(stages[name].cls, "check_pipeline", None)
+        if hook is not None:
+            try:
+                hook(stages[name], pipeline)
+            except ValueError as exc:
+                raise ConfigError(f"{name}: {exc}") from None
+    return pipeline
 
 
 def instantiate(cfg: PipelineConfig):

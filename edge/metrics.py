@@ -109,7 +109,7 @@ class GraphMetrics:
                 for name, mb in self.edges.items()
             }
             el = self.elapsed_s()
-            return {
+            out = {
                 "frames": self.frames_out,
                 "elapsed_s": el,
                 "fps": self.frames_out / el if el > 0 else None,
@@ -119,6 +119,26 @@ class GraphMetrics:
                 "stages": stages,
                 "edges": edges,
             }
+        out["quality"] = quality(stages)
+        return out
+
+
+def quality(stages: dict) -> dict:
+    """Segmentation figures from stage counters: predicted class fractions and live accuracy.
+
+    The inference stage counts pred_px_<class> and, with ground truth, gt_tree_px /
+    gt_tree_correct (total accuracy excluding ground and sky, the paper's measure).
+    """
+    q: dict = {}
+    for s in stages.values():
+        c = s["counters"]
+        px = {k[len("pred_px_"):]: v for k, v in c.items() if k.startswith("pred_px_")}
+        total = sum(px.values())
+        if total:
+            q["class_fractions"] = {k: v / total for k, v in px.items()}
+        if c.get("gt_tree_px"):
+            q["tree_accuracy"] = c.get("gt_tree_correct", 0) / c["gt_tree_px"]
+    return q
 
 
 def format_table(summary: dict) -> str:
@@ -138,6 +158,11 @@ def format_table(summary: dict) -> str:
     lines.insert(1, "  ".join("-" * w for w in widths))
     for name, e in summary["edges"].items():
         lines.append(f"edge {name}: policy={e['policy']} capacity={e['capacity']} drops={e['drops']} max_depth={e['max_depth']}")
+    q = summary.get("quality") or {}
+    if "class_fractions" in q:
+        lines.append("predicted classes: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in q["class_fractions"].items()))
+    if "tree_accuracy" in q:
+        lines.append(f"accuracy vs ground truth (tree pixels, excluding ground and sky): {q['tree_accuracy']:.3f}")
     lines.append(
         f"total: {summary['frames']} frames in {summary['elapsed_s']:.2f} s = {f(summary['fps'], '{:.1f}')} fps, "
         f"capture->chain end p50 {f(summary['latency_p50_ms'])} ms p99 {f(summary['latency_p99_ms'])} ms, drops {summary['drops']}"

@@ -10,6 +10,8 @@ KINDS: dict[str, str] = {
     # sources
     "recorded": "edge.stages.recorded:RecordedSource",
     "scene": "edge.stages.scene:AnalyticSceneSource",
+    # stages
+    "infer": "edge.stages.infer:InferenceStage",
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",

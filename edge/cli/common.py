@@ -63,7 +63,11 @@ class StatusLine:
         s = m.summary()
         fps = "-" if s["fps"] is None else f"{s['fps']:.1f}"
         lat = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.1f}"
-        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {s['drops']}  latency p50 {lat} ms")
+        q = s.get("quality", {})
+        acc = f"  acc {q['tree_accuracy']:.3f}" if "tree_accuracy" in q else ""
+        leaf = q.get("class_fractions", {}).get("leaf")
+        leaf = f"  leaf {100 * leaf:.0f}%" if leaf is not None else ""
+        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {s['drops']}  latency p50 {lat} ms{acc}{leaf}")
         sys.stderr.flush()
         self.shown = True
 

@@ -1,0 +1,1 @@
+"""ONNX inference: model bundles, pre/post-processing (pure), and the onnxruntime session."""

@@ -1,0 +1,38 @@
+"""onnxruntime session creation with execution-provider preference and CPU fallback."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from .bundle import BundleError
+
+log = logging.getLogger("arborseg.infer")
+
+#: tried in this order; what the installed onnxruntime lacks is skipped
+PREFERRED = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+
+
+def create_session(onnx_path: Path, providers: list[str] | None = None, threads: int = 2):
+    """Returns (session, providers actually in use). Raises BundleError on a corrupt model."""
+    import onnxruntime as ort
+
+    wanted = list(providers or PREFERRED)
+    available = ort.get_available_providers()
+    use = [p for p in wanted if p in available]
+    if "CPUExecutionProvider" not in use:
+        use.append("CPUExecutionProvider")  # always keep a provider that works
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = max(1, int(threads))
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=use)
+    except Exception as exc:  # onnxruntime raises its own exception types for a bad file
+        raise BundleError(f"{onnx_path}: cannot load the ONNX model ({type(exc).__name__}: {str(exc)[:300]})") from None
+    active = sess.get_providers()
+    skipped = [p for p in wanted if p not in active]
+    if skipped and skipped != ["CPUExecutionProvider"]:
+        log.info("execution providers not available here: %s; running on %s", ", ".join(skipped), ", ".join(active))
+    return sess, active

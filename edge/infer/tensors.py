@@ -1,0 +1,43 @@
+"""Pure pre- and post-processing between frame arrays and network tensors."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def to_input(img: np.ndarray, width: int, height: int, mean, std, *, nearest: bool = False) -> np.ndarray:
+    """uint8 HxWxC image -> float32 [1, C, height, width], (x/255 - mean) / std per channel.
+
+    Colour is resized with area averaging; depth encodings with nearest neighbour, since
+    averaging across a depth edge (or into the invalid code 0) invents surfaces.
+    """
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.shape[1] != width or img.shape[0] != height:
+        interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if img.shape[1] > width else cv2.INTER_LINEAR)
+        img = cv2.resize(np.ascontiguousarray(img), (width, height), interpolation=interp)
+        if img.ndim == 2:
+            img = img[..., None]
+    c = img.shape[2]
+    scale = (1.0 / (255.0 * np.asarray(std, np.float32))).reshape(1, 1, c)
+    shift = (np.asarray(mean, np.float32) / np.asarray(std, np.float32)).reshape(1, 1, c)
+    x = img.astype(np.float32) * scale - shift
+    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+
+
+def labels_from_logits(logits: np.ndarray, want_confidence: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """[1, K, H, W] logits -> uint8 labels HxW and (optionally) float32 softmax max-probability."""
+    z = logits[0]
+    labels = np.argmax(z, axis=0).astype(np.uint8)
+    if not want_confidence:
+        return labels, None
+    m = z.max(axis=0)
+    s = np.exp(z - m).sum(axis=0)
+    return labels, (1.0 / s).astype(np.float32)  # max softmax = exp(0) / sum
+
+
+def to_frame_size(arr: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Bring labels (nearest) or confidence back to the frame's size."""
+    if arr.shape[1] == width and arr.shape[0] == height:
+        return arr
+    return cv2.resize(arr, (width, height), interpolation=cv2.INTER_NEAREST)

@@ -1,0 +1,117 @@
+"""Stage 'infer': runs a model bundle (model.onnx + model.json) in onnxruntime.
+
+Reads frame.rgb and, for RGB-D models, frame.hha (made by the 'hha' stage with the
+bundle's encoding and ranges); writes frame.labels (class ids of the bundle's table,
+at frame size) and optionally frame.confidence. With ground truth on the frame it
+counts tree-pixel accuracy (total accuracy excluding ground and sky, as in the paper)
+and predicted class fractions into the stage's counters.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..classes import TABLES
+from ..frame import Frame
+from ..infer.bundle import BundleError, check_onnx_io, load_bundle
+from ..infer.tensors import labels_from_logits, to_frame_size, to_input
+from ..stage import StageContext
+
+TREE_FIRST = 2  # ids >= 2 are tree parts in both class tables (ground 0, sky 1)
+
+
+@dataclass
+class InferConfig:
+    #: model bundle directory (model.onnx + model.json)
+    bundle: str = "models/default"
+    #: intra-op threads for the CPU provider
+    threads: int = 2
+    #: execution providers in order of preference; empty = TensorRT, CUDA, CPU (what is installed)
+    providers: list[str] = field(default_factory=list)
+    #: also write frame.confidence (max softmax probability)
+    confidence: bool = False
+    #: the class table the rest of the pipeline expects
+    classes: str = "tree6"
+
+    def validate(self) -> None:
+        if self.threads < 1:
+            raise ValueError(f"threads: must be >= 1, got {self.threads}")
+        if self.classes not in TABLES:
+            raise ValueError(f"classes: expected one of {', '.join(TABLES)}, got {self.classes!r}")
+
+
+class InferenceStage:
+    ROLE = "stage"
+    Config = InferConfig
+
+    def __init__(self, config: InferConfig) -> None:
+        self.cfg = config
+        self.session = None
+
+    @staticmethod
+    def check_pipeline(spec, pipeline) -> None:
+        """At config time: the bundle must exist, match the class table and the hha stage's encoding."""
+        b = load_bundle(spec.config.bundle)
+        want = TABLES[spec.config.classes]
+        if b.classes.id != want.id or tuple(b.classes.names) != want.names:
+            raise BundleError(f"{b.path}/model.json has classes {b.classes.id} {list(b.classes.names)}; "
+                              f"{spec.name}.classes is {want.id} {list(want.names)}")
+        chain = pipeline.graph.stages
+        before = chain[: chain.index(spec.name)] if spec.name in chain else []
+        hha = [pipeline.spec(n) for n in before if pipeline.spec(n).kind == "hha"]
+        if b.depth is not None and hha:
+            enc = getattr(hha[-1].config, "encoding", None)
+            if enc is not None and enc != b.depth_encoding:
+                raise BundleError(f"{hha[-1].name}.encoding is {enc!r}, but {b.path}/model.json wants depth "
+                                  f"encoding {b.depth_encoding!r}")
+
+    def open(self, ctx: StageContext) -> None:
+        from ..infer.session import create_session
+
+        self.ctx = ctx
+        self.bundle = load_bundle(self.cfg.bundle)
+        self.session, self.providers = create_session(self.bundle.onnx_path, self.cfg.providers or None, self.cfg.threads)
+        check_onnx_io(self.bundle, self.session)
+        wanted = self.cfg.providers or []
+        if wanted and self.providers[0] != wanted[0]:
+            ctx.count("provider_fallback", 1)
+            ctx.log.warning("%s not available; running on %s", wanted[0], self.providers[0])
+        self.names = self.bundle.classes.names
+
+    def process(self, frame: Frame) -> Frame:
+        b = self.bundle
+        feeds = {b.rgb.name: to_input(frame.rgb, b.width, b.height, b.rgb.mean, b.rgb.std)}
+        if b.depth is not None:
+            hha = frame.hha
+            if hha is None:
+                raise ValueError(f"model {b.model_id} needs a '{b.depth_encoding}' depth input but frame.hha is "
+                                 "missing: put an 'hha' stage before this one")
+            ch = 1 if hha.ndim == 2 else hha.shape[2]
+            if ch != b.depth.channels:
+                raise ValueError(f"frame.hha has {ch} channels, model {b.model_id} expects {b.depth.channels} "
+                                 f"({b.depth_encoding})")
+            feeds[b.depth.name] = to_input(hha, b.width, b.height, b.depth.mean, b.depth.std, nearest=True)
+        out = self.session.run([b.output_name], feeds)[0]
+        if b.output_kind == "labels":
+            labels, conf = out[0].astype(np.uint8), None
+        else:
+            labels, conf = labels_from_logits(out, self.cfg.confidence)
+        h, w = frame.shape
+        labels = to_frame_size(labels, w, h)
+        if conf is not None:
+            conf = to_frame_size(conf, w, h)
+        self._count(labels, frame.gt_labels)
+        return frame.derive(labels=labels, confidence=conf)
+
+    def _count(self, labels: np.ndarray, gt: np.ndarray | None) -> None:
+        counts = np.bincount(labels.ravel(), minlength=len(self.names))
+        for i, n in enumerate(self.names):
+            self.ctx.count(f"pred_px_{n}", int(counts[i]))
+        if gt is not None:
+            tree = (gt >= TREE_FIRST) & (gt < len(self.names))
+            self.ctx.count("gt_tree_px", int(tree.sum()))
+            self.ctx.count("gt_tree_correct", int((tree & (labels == gt)).sum()))
+
+    def close(self) -> None:
+        self.session = None

@@ -1,0 +1,179 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from edge.config import ConfigError, load_config
+from edge.infer.bundle import BundleError, load_bundle
+from edge.infer.tensors import labels_from_logits, to_input
+from edge.stage import StageContext
+from edge.stages.infer import InferConfig, InferenceStage
+
+from tiny_model import make_bundle, reference_labels
+
+pytest.importorskip("onnx")
+
+
+class Counts:
+    def __init__(self):
+        self.c = {}
+
+    def __call__(self, k, n=1):
+        self.c[k] = self.c.get(k, 0) + n
+
+
+def open_stage(path, **kw):
+    st = InferenceStage(InferConfig(bundle=str(path), **kw))
+    counts = Counts()
+    st.open(StageContext("infer", count=counts))
+    return st, counts
+
+
+def with_hha(frame, seed=3):
+    rng = np.random.default_rng(seed)
+    return frame.derive(hha=rng.integers(0, 256, frame.shape + (3,), dtype=np.uint8))
+
+
+def test_stage_labels_match_a_numpy_forward_pass(tmp_path, frame_factory):
+    w_rgb, w_d = make_bundle(tmp_path / "m", width=64, height=48)
+    st, counts = open_stage(tmp_path / "m", confidence=True)
+    f = with_hha(frame_factory(1))
+    out = st.process(f)
+    ref, z = reference_labels(f.rgb, f.hha, w_rgb, w_d)
+    assert np.array_equal(out.labels, ref)
+    assert out.seq == f.seq and out.t_capture_ns == f.t_capture_ns and out.hha is f.hha
+    p = np.exp(z - z.max(0)) / np.exp(z - z.max(0)).sum(0)
+    np.testing.assert_allclose(out.confidence, p.max(0), rtol=1e-4)
+    tree = f.gt_labels >= 2
+    assert counts.c["gt_tree_px"] == tree.sum()
+    assert counts.c["gt_tree_correct"] == (tree & (ref == f.gt_labels)).sum()
+    assert sum(counts.c[f"pred_px_{n}"] for n in ("ground", "sky", "trunk", "branch", "twig", "leaf")) == ref.size
+
+
+def test_resizes_to_the_model_and_back(tmp_path, frame_factory):
+    w_rgb, w_d = make_bundle(tmp_path / "m", width=32, height=24)
+    st, _ = open_stage(tmp_path / "m")
+    f = with_hha(frame_factory(2))
+    out = st.process(f)
+    rgb_s = cv2.resize(np.ascontiguousarray(f.rgb), (32, 24), interpolation=cv2.INTER_AREA)
+    hha_s = cv2.resize(np.ascontiguousarray(f.hha), (32, 24), interpolation=cv2.INTER_NEAREST)
+    ref, _ = reference_labels(rgb_s, hha_s, w_rgb, w_d)
+    assert out.labels.shape == (48, 64)
+    assert np.array_equal(out.labels, cv2.resize(ref, (64, 48), interpolation=cv2.INTER_NEAREST))
+
+
+def test_missing_hha_is_a_clear_error(tmp_path, frame_factory):
+    make_bundle(tmp_path / "m")
+    st, _ = open_stage(tmp_path / "m")
+    with pytest.raises(ValueError, match="needs a 'normalized' depth input but frame.hha is missing"):
+        st.process(frame_factory(0))
+    bad = frame_factory(0).derive(hha=np.zeros((48, 64, 2), np.uint8))
+    with pytest.raises(ValueError, match="frame.hha has 2 channels, model tiny-0 expects 3"):
+        st.process(bad)
+
+
+def test_fallback_to_cpu_provider(tmp_path, frame_factory):
+    make_bundle(tmp_path / "m", depth_channels=0)
+    st, counts = open_stage(tmp_path / "m", providers=["CUDAExecutionProvider"])
+    assert st.providers[0] == "CPUExecutionProvider" and counts.c.get("provider_fallback") == 1
+    assert st.process(frame_factory(0)).labels.shape == (48, 64)
+
+
+def test_bundle_errors(tmp_path):
+    with pytest.raises(BundleError, match="model bundle not found"):
+        load_bundle(tmp_path / "none")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BundleError, match=r"empty/model.json: missing file"):
+        load_bundle(tmp_path / "empty")
+    make_bundle(tmp_path / "m")
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    bad = dict(meta)
+    del bad["input"]["depth"]["ranges"]
+    (tmp_path / "m" / "model.json").write_text(json.dumps(bad))
+    with pytest.raises(BundleError, match="input.depth.ranges: the 'normalized' encoding needs its training ranges"):
+        load_bundle(tmp_path / "m")
+    (tmp_path / "m" / "model.json").write_text("{not json")
+    with pytest.raises(BundleError, match="model.json: not valid JSON"):
+        load_bundle(tmp_path / "m")
+
+
+def test_corrupt_onnx_fails_at_open(tmp_path):
+    make_bundle(tmp_path / "m")
+    (tmp_path / "m" / "model.onnx").write_bytes(b"\x08\x01garbage" * 10)
+    with pytest.raises(BundleError, match=r"model.onnx: cannot load the ONNX model"):
+        open_stage(tmp_path / "m")
+
+
+def test_onnx_inputs_must_match_model_json(tmp_path):
+    make_bundle(tmp_path / "m", rgb_name="image")
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    meta["input"]["rgb"]["name"] = "rgb"
+    (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(BundleError, match=r"has inputs \['depth', 'image'\], but model.json expects an input 'rgb'"):
+        open_stage(tmp_path / "m")
+    make_bundle(tmp_path / "s", width=32, height=24)
+    meta = json.loads((tmp_path / "s" / "model.json").read_text())
+    meta["input"]["width"] = 40
+    (tmp_path / "s" / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(BundleError, match=r"input 'rgb' has shape \[1, 3, 24, 32\], but model.json says \[1, 3, 24, 40\]"):
+        open_stage(tmp_path / "s")
+
+
+def test_class_table_mismatch_is_a_config_error(tmp_path):
+    from edge.classes import FOUR
+
+    make_bundle(tmp_path / "m", depth_channels=0, classes=FOUR, k=4)
+    text = f'[graph]\nsource = "scene"\nstages = ["infer"]\nsinks = ["null"]\n[infer]\nbundle = "{tmp_path / "m"}"\n'
+    with pytest.raises(ConfigError, match=r"^infer: .*model.json has classes tree4/v1 .* infer.classes is tree6/v1"):
+        load_config(text=text)
+
+
+def test_tensor_helpers():
+    img = np.full((4, 6, 3), 255, np.uint8)
+    x = to_input(img, 6, 4, [0.5] * 3, [0.5] * 3)
+    assert x.shape == (1, 3, 4, 6) and np.allclose(x, 1.0)
+    logits = np.zeros((1, 3, 2, 2), np.float32)
+    logits[0, 2] = 1.0
+    lab, conf = labels_from_logits(logits, True)
+    assert lab.tolist() == [[2, 2], [2, 2]]
+    np.testing.assert_allclose(conf, np.e / (np.e + 2), rtol=1e-6)
+
+
+def test_graph_with_inference_records_predictions(tmp_path):
+    from edge.recording import RecordingReader
+
+    from conftest import arborseg
+
+    make_bundle(tmp_path / "m", depth_channels=0, width=48, height=40)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"""
+[graph]
+source = "scene"
+stages = ["infer"]
+sinks = ["recorder"]
+[scene]
+frames = 4
+width = 64
+height = 48
+[infer]
+bundle = "{tmp_path / 'm'}"
+[recorder]
+out = "{tmp_path / 'rec'}"
+""")
+    p = arborseg("run", "--config", cfg, "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["frames"] == 4 and s["stages"]["infer"]["counters"]["gt_tree_px"] > 0
+    r = RecordingReader(tmp_path / "rec")
+    st, _ = open_stage(tmp_path / "m")
+    for rec in r:
+        assert rec.pred is not None
+        assert np.array_equal(rec.pred, st.process(rec.frame).labels)
+
+
+def test_quality_figures_from_counters():
+    from edge.metrics import quality
+
+    q = quality({"infer": {"counters": {"pred_px_leaf": 30, "pred_px_sky": 70, "gt_tree_px": 40, "gt_tree_correct": 30}}})
+    assert q == {"class_fractions": {"leaf": 0.3, "sky": 0.7}, "tree_accuracy": 0.75}
