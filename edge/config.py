@@ -45,6 +45,12 @@ class GraphConfig:
     policy: str = "auto"
     queue_size: int = 4
     drain_timeout_s: float = 10.0
+    #: reopen a source that stalls or fails: auto (live sources only) | always | never
+    reopen: str = "auto"
+    #: a source without a frame for this long counts as stalled
+    stall_s: float = 2.0
+    #: give up after this many reopen attempts in a row (0 = never give up)
+    max_reopens: int = 0
 
 
 @dataclass
@@ -192,6 +198,10 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         raise ConfigError(f"graph.mode: expected 'threaded' or 'sequential', got {graph.mode!r}")
     if graph.policy not in ("auto", "latest", "block"):
         raise ConfigError(f"graph.policy: expected 'auto', 'latest' or 'block', got {graph.policy!r}")
+    if graph.reopen not in ("auto", "always", "never"):
+        raise ConfigError(f"graph.reopen: expected 'auto', 'always' or 'never', got {graph.reopen!r}")
+    if graph.stall_s <= 0:
+        raise ConfigError(f"graph.stall_s: must be > 0, got {graph.stall_s}")
     if graph.queue_size < 1:
         raise ConfigError(f"graph.queue_size: must be >= 1, got {graph.queue_size}")
     stages: dict[str, StageSpec] = {}
@@ -231,12 +241,18 @@ def instantiate(cfg: PipelineConfig):
     """Build the Graph (stage objects) from a validated config. Heavy imports happen in open()."""
     from .runner import Graph
 
+    from .supervise import ReopeningSource, ReopenPolicy
+
     def make(name):
         s = cfg.stages[name]
         return (name, s.cls(s.config))
 
+    g = cfg.graph
+    src_name, src = make(g.source)
+    if g.reopen == "always" or (g.reopen == "auto" and getattr(src, "live", False)):
+        src = ReopeningSource(src, ReopenPolicy(stall_s=g.stall_s, max_reopens=g.max_reopens))
     return Graph(
-        source=make(cfg.graph.source),
+        source=(src_name, src),
         stages=[make(n) for n in cfg.graph.stages],
         sinks=[make(n) for n in cfg.graph.sinks],
     )

@@ -81,6 +81,9 @@ class GraphRunner:
         if self._stop_source.is_set():
             self._abort.set()  # a second request: stop now
         self._stop_source.set()
+        interrupt = getattr(self.graph.source[1], "interrupt", None)
+        if interrupt is not None:
+            interrupt()
 
     @property
     def policy(self) -> str:

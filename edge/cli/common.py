@@ -88,18 +88,28 @@ def run_graph(cfg, args) -> int:
     except (ValueError, TypeError) as exc:
         error(str(exc))
         return 2
+    from ..sdnotify import SystemdNotifier
+
     status = StatusLine(enabled=sys.stderr.isatty() and not args.json)
+    systemd = SystemdNotifier()
+
+    def on_tick(metrics):
+        status(metrics)
+        systemd.on_tick(metrics)
+
     rc = 0
     summary = None
     with stop_on_signals(runner):
         try:
-            summary = runner.run(on_tick=status)
+            summary = runner.run(on_tick=on_tick)
         except GraphError as exc:
             status.done()
             error(str(exc))
             summary = runner.metrics.summary()
             summary["error"] = {"stage": exc.stage, "message": str(exc)}
             rc = 1
+    systemd.stopping()
+    systemd.close()
     status.done()
     if args.json:
         print(json.dumps(summary, indent=2))
