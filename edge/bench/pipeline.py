@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import parse_size, stats
+from . import parse_size
 
 
 class MemorySource:
@@ -126,9 +126,8 @@ def run(args) -> dict:
         s = GraphRunner(g, GraphOptions(mode="threaded")).run()
     rec_sink = s["stages"]["recorder"]
     src = s["stages"]["recorded"]
-    return stats(
-        "pipeline",
-        [rec_sink["p50_ms"]],
+    return dict(
+        name="pipeline",
         size=f"{w}x{h}",
         frames=s["frames"],
         median_ms=rec_sink["e2e_p50_ms"],
