@@ -10,6 +10,9 @@ KINDS: dict[str, str] = {
     # sources
     "recorded": "edge.stages.recorded:RecordedSource",
     "scene": "edge.stages.scene:AnalyticSceneSource",
+    # stages
+    "cleanup": "edge.stages.cleanup:CleanupStage",
+    "hha": "edge.stages.hha:HhaStage",
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",

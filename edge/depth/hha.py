@@ -1,0 +1,295 @@
+"""HHA and HA encodings of metric depth (Gupta et al., ECCV 2014; Digumarti et al., ICRA 2019).
+
+Three steps, each a pure function:
+1. geometry: normals (7x7 plane fit), gravity (given or estimated from 21x21 normals),
+   height above the floor and angle with gravity -> :class:`HhaGeometry` (float channels);
+2. encoding to uint8:
+   - ``gupta``: the reference's fixed constants (disparity 31000 / max(Z_cm, 100), height
+     in cm above the lowest point, angle + 38), bit-compatible with the MATLAB code;
+   - ``normalized``: the tree paper's; each channel's training range (:class:`HhaRanges`)
+     maps linearly to [1, 255], 0 marks invalid depth, depth inverted (nearest = 255);
+   - ``ha``: the normalized depth and angle channels only, for when height is unknown.
+Channel order is R = disparity/depth, G = height, B = angle, as in the reference PNGs.
+
+Geometry is computed in centimetres, as the reference does, so its constants and
+thresholds (the -90/-130 cm virtual floor) apply unchanged.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..frame import FrameError, Intrinsics
+from .gravity import GravityEstimateError, gravity_from_normals, rotation_to_gravity
+from .normals import plane_normals_raw
+
+ENCODINGS = ("gupta", "normalized", "ha")
+ANGLE_RADIUS = 3  # 7x7 window for the angle channel
+GRAVITY_RADIUS = 10  # 21x21 window for the gravity estimate
+FLOOR_FALLBACK_CM = (-90.0, -130.0)  # lowest point above -90 cm -> assume a floor at -130 cm
+MIN_GRAVITY_NORMALS = 500
+#: median valid depth beyond this is not metres (a depth camera does not see 150 m)
+PLAUSIBLE_MEDIAN_M = 150.0
+
+
+@dataclass
+class HhaRanges:
+    """Training ranges of the ``normalized`` / ``ha`` channels; they travel with a trained model.
+
+    Defaults suit trees: the camera 1-8 m from trees up to about 25 m tall, looking
+    up into the crown (depth up to 20 m), heights from slightly below the ground
+    (noise, slopes) to the top of a tall tree, and the full angle range.
+    """
+
+    depth_min: float = 0.5
+    depth_max: float = 20.0
+    height_min: float = -1.0
+    height_max: float = 25.0
+    angle_min: float = 0.0
+    angle_max: float = 180.0
+
+    def __post_init__(self) -> None:
+        for lo, hi in (("depth_min", "depth_max"), ("height_min", "height_max"), ("angle_min", "angle_max")):
+            a, b = getattr(self, lo), getattr(self, hi)
+            if not (math.isfinite(a) and math.isfinite(b) and a < b):
+                raise ValueError(f"{lo}: expected {lo} < {hi}, got {a} and {b}")
+        if self.depth_min <= 0:
+            raise ValueError(f"depth_min: must be > 0 metres, got {self.depth_min}")
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "HhaRanges":
+        known = {f for f in cls.__dataclass_fields__}
+        bad = set(d) - known
+        if bad:
+            raise ValueError(f"{sorted(bad)[0]}: unknown HHA range key (known: {', '.join(sorted(known))})")
+        return cls(**{k: float(v) for k, v in d.items()})
+
+
+@dataclass
+class HhaGeometry:
+    """Float channels before encoding. Height and depth in cm (as the reference), angle in degrees."""
+
+    z_cm: np.ndarray  # camera depth in cm, 0 where the depth is invalid
+    valid: np.ndarray  # bool: depth valid and not in the missing mask
+    height_cm: np.ndarray
+    angle_deg: np.ndarray  # 180 where the 7x7 window has no valid sample
+    gravity: np.ndarray
+    gravity_estimated: bool
+    floor_cm: float | None = None  # the lowest-point floor used (None when camera_height was given)
+
+
+@dataclass
+class HhaResult:
+    image: np.ndarray
+    gravity: np.ndarray | None
+    gravity_estimated: bool = False
+    all_invalid: bool = False
+    notes: list[str] = field(default_factory=list)
+
+
+def check_depth_input(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -> np.ndarray:
+    """Type, shape and unit checks; returns float64 metres with invalid as NaN."""
+    if not isinstance(depth_m, np.ndarray) or depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
+        desc = f"{depth_m.dtype} array of shape {depth_m.shape}" if isinstance(depth_m, np.ndarray) else type(depth_m).__name__
+        hint = " (integer sensor units? divide by the depth scale first)" if isinstance(depth_m, np.ndarray) and depth_m.dtype.kind in "ui" else ""
+        raise FrameError(f"{where}: expected float32 HxW metres, got {desc}{hint}")
+    if depth_m.shape != intrinsics.shape:
+        raise FrameError(f"{where}: expected {intrinsics.height}x{intrinsics.width} (HxW) to match the intrinsics, "
+                         f"got {depth_m.shape[0]}x{depth_m.shape[1]}")
+    d = depth_m.astype(np.float64, copy=False)
+    sample = d[::7, ::7]
+    sample = sample[np.isfinite(sample) & (sample > 0)]
+    if sample.size:
+        med = float(np.median(sample))
+        if med > PLAUSIBLE_MEDIAN_M:
+            raise FrameError(f"{where}: implausible units: median valid depth is {med:.0f} 'metres'; "
+                             f"this looks like millimetres (divide by 1000) or another unit")
+    return d
+
+
+def _normals_input(depth_m: np.ndarray, missing: np.ndarray | None):
+    z_cm = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m * 100.0, 0.0)
+    valid = z_cm > 0
+    if missing is not None:
+        valid &= ~missing
+    return z_cm, valid
+
+
+def _check_missing(missing, shape) -> np.ndarray | None:
+    if missing is None:
+        return None
+    if not isinstance(missing, np.ndarray) or missing.shape != shape:
+        got = missing.shape if isinstance(missing, np.ndarray) else type(missing).__name__
+        raise FrameError(f"missing: expected a bool mask of {shape[0]}x{shape[1]} (HxW), got {got}")
+    return missing.astype(bool, copy=False)
+
+
+def _check_gravity(gravity) -> np.ndarray | None:
+    if gravity is None:
+        return None
+    g = np.asarray(gravity, np.float64).reshape(-1)
+    n = float(np.linalg.norm(g)) if g.shape == (3,) else 0.0
+    if g.shape != (3,) or not math.isfinite(n) or n < 1e-9:
+        raise FrameError(f"gravity: expected a non-zero 3-vector in the camera frame, got {gravity!r}")
+    return g / n
+
+
+def estimate_gravity(depth_m: np.ndarray, intrinsics: Intrinsics, *, missing: np.ndarray | None = None,
+                     min_normals: int = MIN_GRAVITY_NORMALS) -> np.ndarray:
+    """Gravity (unit vector, camera frame, pointing down) by the reference's 45-then-15 degree scheme.
+
+    Uses the normals of 21x21 plane fits. Raises GravityEstimateError when fewer than
+    ``min_normals`` pixels have a normal (sparse or empty depth).
+    """
+    d = check_depth_input(depth_m, intrinsics)
+    z_cm, valid = _normals_input(d, _check_missing(missing, intrinsics.shape))
+    return _estimate_from(z_cm, valid, intrinsics, min_normals)
+
+
+def _estimate_from(z_cm, valid, intrinsics, min_normals) -> np.ndarray:
+    if int(valid.sum()) < min_normals:
+        raise GravityEstimateError(f"gravity: only {int(valid.sum())} valid depth pixels (need {min_normals})")
+    a, b, c = plane_normals_raw(z_cm, valid, intrinsics, GRAVITY_RADIUS)
+    norm2 = a * a
+    norm2 += b * b
+    norm2 += c * c
+    keep = norm2 > 0  # windows without samples have no normal
+    inv_norm = 1.0 / np.sqrt(norm2[keep])
+    n2 = np.stack([a[keep] * inv_norm, b[keep] * inv_norm, c[keep] * inv_norm])
+    if n2.shape[1] < min_normals:
+        raise GravityEstimateError(f"gravity: only {n2.shape[1]} normals (need {min_normals})")
+    return gravity_from_normals(n2)
+
+
+def geometry(depth_m: np.ndarray, intrinsics: Intrinsics, *, gravity=None, camera_height: float | None = None,
+             missing: np.ndarray | None = None, need_height: bool = True,
+             min_gravity_normals: int = MIN_GRAVITY_NORMALS) -> HhaGeometry:
+    """Disparity, height and angle channels as floats (see the module doc)."""
+    d = check_depth_input(depth_m, intrinsics)
+    g = _check_gravity(gravity)
+    z_cm, valid = _normals_input(d, _check_missing(missing, intrinsics.shape))
+    estimated = g is None
+    if g is None:
+        g = _estimate_from(z_cm, valid, intrinsics, min_gravity_normals)
+    angle = angle_with_gravity(*plane_normals_raw(z_cm, valid, intrinsics, ANGLE_RADIUS), g)
+    height = None
+    floor = None
+    if need_height:
+        # h = -(R_g^T P)_y = -Z * (R01*u + R11*v + R21), P the point of the (filled) depth
+        r = rotation_to_gravity(g)
+        h, w = z_cm.shape
+        u = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
+        v = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
+        factor = (r[0, 1] * u)[None, :] + (r[1, 1] * v + r[2, 1])[:, None]
+        height = np.multiply(z_cm, factor)
+        np.negative(height, out=height)
+        if camera_height is not None:
+            height += 100.0 * float(camera_height)
+        else:
+            floor = float(height.min())
+            if floor > FLOOR_FALLBACK_CM[0]:
+                floor = FLOOR_FALLBACK_CM[1]
+            height -= floor
+    return HhaGeometry(z_cm=z_cm, valid=valid, height_cm=height, angle_deg=angle, gravity=g,
+                       gravity_estimated=estimated, floor_cm=floor)
+
+
+def angle_with_gravity(a: np.ndarray, b: np.ndarray, c: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Degrees between the normals (a, b, c) (not normalised) and g; 180 where there is no normal."""
+    cos = a * g[0]
+    cos += b * g[1]
+    cos += c * g[2]
+    norm2 = a * a
+    norm2 += b * b
+    norm2 += c * c
+    np.sqrt(norm2, out=norm2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos /= norm2
+    # MATLAB's max(-1, NaN) is -1: a pixel without a normal gets 180 degrees
+    np.nan_to_num(cos, copy=False, nan=-1.0)
+    np.clip(cos, -1.0, 1.0, out=cos)
+    return np.degrees(np.arccos(cos, out=cos), out=cos)
+
+
+def round_half_away_u8(x: np.ndarray) -> np.ndarray:
+    """MATLAB uint8(): round half away from zero, saturate to [0, 255], NaN -> 0."""
+    y = np.floor(np.abs(x) + 0.5)
+    np.copysign(y, x, out=y)
+    np.nan_to_num(y, copy=False, nan=0.0)
+    np.clip(y, 0, 255, out=y)
+    return y.astype(np.uint8)
+
+
+def encode_gupta(geo: HhaGeometry) -> np.ndarray:
+    """The reference's constants. Invalid depth has no code here: it reads as near (255)."""
+    disparity = 31000.0 / np.maximum(geo.z_cm, 100.0)
+    out = np.empty(geo.z_cm.shape + (3,), np.uint8)
+    out[..., 0] = round_half_away_u8(disparity)
+    out[..., 1] = round_half_away_u8(geo.height_cm)
+    out[..., 2] = round_half_away_u8(geo.angle_deg + 38.0)
+    return out
+
+
+def _scale(x: np.ndarray, lo: float, hi: float, invert: bool = False) -> np.ndarray:
+    """Linear map of [lo, hi] (clipped) onto [1, 255]; inverted maps lo to 255."""
+    t = (np.clip(x, lo, hi) - lo) * (254.0 / (hi - lo))
+    if invert:
+        t = 254.0 - t
+    return np.floor(t + 1.5).astype(np.uint8)  # 1 + round(t), t in [0, 254]
+
+
+def encode_normalized(geo: HhaGeometry, ranges: HhaRanges, channels: str = "hha") -> np.ndarray:
+    """The paper's encoding: [1, 255] per channel over the training range, 0 = invalid depth."""
+    depth_m = geo.z_cm / 100.0
+    planes = [_scale(depth_m, ranges.depth_min, ranges.depth_max, invert=True)]
+    if channels == "hha":
+        planes.append(_scale(geo.height_cm / 100.0, ranges.height_min, ranges.height_max))
+    planes.append(_scale(geo.angle_deg, ranges.angle_min, ranges.angle_max))
+    out = np.stack(planes, axis=-1)
+    out[~geo.valid] = 0
+    return out
+
+
+def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
+                camera_height: float | None = None, ranges: HhaRanges | None = None,
+                missing: np.ndarray | None = None,
+                min_gravity_normals: int = MIN_GRAVITY_NORMALS) -> HhaResult:
+    """:func:`hha` with what a stage needs to know: the gravity used, whether it was estimated,
+    whether the frame had no valid depth at all. Raises GravityEstimateError when gravity
+    is not given and cannot be estimated."""
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
+    if ranges is not None and not isinstance(ranges, HhaRanges):
+        ranges = HhaRanges.from_dict(ranges)
+    d = check_depth_input(depth_m, intrinsics)
+    channels = 2 if encoding == "ha" else 3
+    if not np.any(np.isfinite(d) & (d > 0)):
+        return HhaResult(np.zeros(intrinsics.shape + (channels,), np.uint8), _check_gravity(gravity),
+                         all_invalid=True, notes=["no valid depth"])
+    geo = geometry(d, intrinsics, gravity=gravity, camera_height=camera_height, missing=missing,
+                   need_height=encoding != "ha", min_gravity_normals=min_gravity_normals)
+    if encoding == "gupta":
+        img = encode_gupta(geo)
+    else:
+        img = encode_normalized(geo, ranges or HhaRanges(), "hha" if encoding == "normalized" else "ha")
+    return HhaResult(img, geo.gravity, gravity_estimated=geo.gravity_estimated)
+
+
+def hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
+        camera_height: float | None = None, ranges: HhaRanges | None = None,
+        missing: np.ndarray | None = None) -> np.ndarray:
+    """HHA (HxWx3 uint8; HxWx2 for ``ha``) of depth in metres (float32/float64, NaN invalid).
+
+    gravity: unit vector in the camera frame pointing down (estimated when None);
+    camera_height: metres above the ground (height = camera_height + height relative to
+    the camera, instead of the reference's lowest-point rule); missing: bool mask of
+    pixels whose depth was filled in (the reference's raw == 0), excluded from normals.
+    """
+    return compute_hha(depth_m, intrinsics, encoding=encoding, gravity=gravity, camera_height=camera_height,
+                       ranges=ranges, missing=missing).image

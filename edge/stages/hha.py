@@ -1,0 +1,107 @@
+"""Stage 'hha': writes frame.hha from frame.depth_clean (else frame.depth).
+
+Gravity comes from the frame (IMU, simulator) when it has one; otherwise it is estimated
+from the depth. When that fails (too few valid pixels) the stage falls back to the last
+gravity it used, or to the configured one, and counts it (``hha_gravity_fallback``).
+A frame without any valid depth gets an all-zero HHA and the flag ``hha_all_invalid``.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..depth.gravity import GravityEstimateError
+from ..depth.hha import ENCODINGS, HhaRanges, compute_hha
+from ..frame import Frame
+from ..stage import StageContext
+
+
+@dataclass
+class HhaConfig:
+    #: gupta (reference constants) | normalized (the paper's, ranges below) | ha (2 channels)
+    encoding: str = "normalized"
+    #: frame = use frame.gravity when present, else estimate; estimate = always estimate
+    gravity: str = "frame"
+    #: gravity (camera frame, pointing down) to fall back to before any has been seen
+    fallback_gravity: list[float] = field(default_factory=lambda: [0.0, 1.0, 0.0])
+    #: use frame.camera_height when present (height above ground); else the lowest-point rule
+    use_camera_height: bool = True
+    #: JSON file with the training ranges (HhaRanges.to_dict()); empty = the defaults below
+    ranges_file: str = ""
+    depth_min: float = 0.5
+    depth_max: float = 20.0
+    height_min: float = -1.0
+    height_max: float = 25.0
+    angle_min: float = 0.0
+    angle_max: float = 180.0
+    #: fewest normals for a gravity estimate
+    min_gravity_normals: int = 500
+
+    def validate(self) -> None:
+        if self.encoding not in ENCODINGS:
+            raise ValueError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {self.encoding!r}")
+        if self.gravity not in ("frame", "estimate"):
+            raise ValueError(f"gravity: expected 'frame' or 'estimate', got {self.gravity!r}")
+        g = np.asarray(self.fallback_gravity, float)
+        if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
+            raise ValueError(f"fallback_gravity: expected a non-zero [gx, gy, gz], got {self.fallback_gravity}")
+        if not self.ranges_file:
+            self.ranges()
+
+    def ranges(self) -> HhaRanges:
+        if self.ranges_file:
+            p = Path(self.ranges_file)
+            try:
+                return HhaRanges.from_dict(json.loads(p.read_text()))
+            except FileNotFoundError:
+                raise ValueError(f"ranges_file: {p}: file not found") from None
+            except (json.JSONDecodeError, ValueError, TypeError) as exc:
+                raise ValueError(f"ranges_file: {p}: {exc}") from None
+        try:
+            return HhaRanges(self.depth_min, self.depth_max, self.height_min, self.height_max,
+                             self.angle_min, self.angle_max)
+        except ValueError as exc:
+            raise ValueError(str(exc)) from None
+
+
+class HhaStage:
+    ROLE = "stage"
+    Config = HhaConfig
+
+    def __init__(self, config: HhaConfig) -> None:
+        self.cfg = config
+
+    def open(self, ctx: StageContext) -> None:
+        self.ctx = ctx
+        self.rng = self.cfg.ranges()
+        g = np.asarray(self.cfg.fallback_gravity, np.float64)
+        self.last_gravity = g / np.linalg.norm(g)
+
+    def process(self, frame: Frame) -> Frame:
+        depth = frame.depth_clean if frame.depth_clean is not None else frame.depth
+        gravity = frame.gravity if self.cfg.gravity == "frame" else None
+        height = frame.camera_height if self.cfg.use_camera_height else None
+        flags = set()
+        kw = dict(encoding=self.cfg.encoding, camera_height=height, ranges=self.rng,
+                  min_gravity_normals=self.cfg.min_gravity_normals)
+        try:
+            res = compute_hha(depth, frame.intrinsics, gravity=gravity, **kw)
+        except GravityEstimateError as exc:
+            self.ctx.count("hha_gravity_fallback", 1)
+            self.ctx.log.debug("hha: %s; using the last gravity", exc)
+            flags.add("hha_gravity_fallback")
+            res = compute_hha(depth, frame.intrinsics, gravity=self.last_gravity, **kw)
+        if res.all_invalid:
+            self.ctx.count("hha_all_invalid", 1)
+            flags.add("hha_all_invalid")
+        else:
+            if res.gravity_estimated:
+                self.ctx.count("hha_gravity_estimated", 1)
+            self.last_gravity = res.gravity
+        return frame.derive(hha=res.image, flags=flags)
+
+    def close(self) -> None:
+        pass
