@@ -12,6 +12,8 @@ import numpy as np
 
 BENCHES: dict[str, tuple[str, str]] = {
     "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
+    "hha": ("edge.bench.hha", "HHA encoding (gupta with gravity estimation, normalized with gravity given) vs a straightforward baseline"),
+    "cleanup": ("edge.bench.cleanup", "depth cleanup (range, flying pixels, median, hole fill) vs a straightforward baseline"),
 }
 
 
