@@ -12,6 +12,8 @@ KINDS: dict[str, str] = {
     "scene": "edge.stages.scene:AnalyticSceneSource",
     # stages
     "infer": "edge.stages.infer:InferenceStage",
+    "cleanup": "edge.stages.cleanup:CleanupStage",
+    "hha": "edge.stages.hha:HhaStage",
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",
