@@ -1,0 +1,60 @@
+"""Per-stream receive statistics over a sliding window; time is passed in (seconds)."""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class StreamStats:
+    window_s: float = 2.0
+    #: count seq gaps (for streams sent every frame; overlay and stats skip frames by design)
+    every_frame: bool = True
+    received: int = 0
+    errors: int = 0
+    last_seq: int | None = None
+    seq_gaps: int = 0
+    _times: deque = field(default_factory=deque)
+    _latency_ms: deque = field(default_factory=lambda: deque(maxlen=300))
+
+    def add(self, now_s: float, seq: int, latency_ms: float) -> None:
+        self.received += 1
+        if self.every_frame and self.last_seq is not None and seq > self.last_seq + 1:
+            self.seq_gaps += seq - self.last_seq - 1
+        self.last_seq = seq
+        self._times.append(now_s)
+        self._latency_ms.append(latency_ms)
+        self._trim(now_s)
+
+    def _trim(self, now_s: float) -> None:
+        while self._times and now_s - self._times[0] > self.window_s:
+            self._times.popleft()
+
+    def rate_hz(self, now_s: float) -> float:
+        self._trim(now_s)
+        if len(self._times) < 2:
+            return 0.0
+        span = max(now_s - self._times[0], self._times[-1] - self._times[0])
+        return (len(self._times) - 1) / span if span > 0 else 0.0
+
+    def latency_ms(self, q: float) -> float | None:
+        return float(np.percentile(list(self._latency_ms), q)) if self._latency_ms else None
+
+    def summary(self, now_s: float) -> dict:
+        return {"received": self.received, "rate_hz": self.rate_hz(now_s), "last_seq": self.last_seq,
+                "seq_gaps": self.seq_gaps, "errors": self.errors,
+                "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99)}
+
+
+def format_line(stream: str, s: dict) -> str:
+    lat = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.1f}/{s['latency_p99_ms']:.1f}"
+    return (f"{stream:<13} {s['rate_hz']:6.1f} Hz  latency p50/p99 {lat:>11} ms  "
+            f"received {s['received']}  gaps {s['seq_gaps']}  errors {s['errors']}")
+
+
+def format_fractions(fractions: dict[str, float] | None) -> str:
+    if not fractions:
+        return "classes       -"
+    return "classes       " + "  ".join(f"{k} {100 * v:.1f}%" for k, v in fractions.items())
