@@ -16,12 +16,16 @@ class StreamStats:
     errors: int = 0
     last_seq: int | None = None
     seq_gaps: int = 0
+    #: times seq went backwards: the publisher restarted
+    seq_resets: int = 0
     _times: deque = field(default_factory=deque)
     _latency_ms: deque = field(default_factory=lambda: deque(maxlen=300))
 
     def add(self, now_s: float, seq: int, latency_ms: float) -> None:
         self.received += 1
-        if self.every_frame and self.last_seq is not None and seq > self.last_seq + 1:
+        if self.last_seq is not None and seq < self.last_seq:
+            self.seq_resets += 1
+        elif self.every_frame and self.last_seq is not None and seq > self.last_seq + 1:
             self.seq_gaps += seq - self.last_seq - 1
         self.last_seq = seq
         self._times.append(now_s)
@@ -44,7 +48,7 @@ class StreamStats:
 
     def summary(self, now_s: float) -> dict:
         return {"received": self.received, "rate_hz": self.rate_hz(now_s), "last_seq": self.last_seq,
-                "seq_gaps": self.seq_gaps, "errors": self.errors,
+                "seq_gaps": self.seq_gaps, "seq_resets": self.seq_resets, "errors": self.errors,
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99)}
 
 
