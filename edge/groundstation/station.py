@@ -48,6 +48,7 @@ class GroundStation:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
+        self._info_tried = 0.0
         self.session = None
         self._sub = None
 
@@ -62,6 +63,16 @@ class GroundStation:
         self._sub = self.session.declare_subscriber(schema.key(self.robot, self.camera, "*"), self._on_sample)
         if query_latest:
             self.query_latest()
+
+    def query_info(self, timeout_s: float = 1.0) -> dict | None:
+        """Ask for the info document (intrinsics, classes, palette) of the publisher."""
+        for reply in self.session.get(schema.key(self.robot, self.camera, schema.INFO), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    self.info = schema.decode_json(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
+                except schema.SchemaError as exc:
+                    log.warning("%s", exc)
+        return self.info
 
     def query_latest(self, timeout_s: float = 2.0) -> int:
         """Ask the publishers for info and the latest sample of each stream (a late joiner's catch-up)."""
@@ -114,6 +125,10 @@ class GroundStation:
                 continue
             try:
                 self.handle(item)
+                if self.info is None and time.monotonic() - self._info_tried > 1.0:
+                    # a publisher appeared after we started: discover what it is
+                    self._info_tried = time.monotonic()
+                    self.query_info()
             except schema.SchemaError as exc:
                 st = self.streams.get(schema.stream_of(item.key))
                 if st is not None:
