@@ -12,6 +12,7 @@ import numpy as np
 
 BENCHES: dict[str, tuple[str, str]] = {
     "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
+    "zenoh": ("edge.bench.zenoh", "labels published at 30 Hz over zenoh, received in another process: latency"),
 }
 
 
