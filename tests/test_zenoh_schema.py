@@ -158,3 +158,10 @@ def test_config_validation_and_help_do_not_import_zenoh():
             "print(sorted(m for m in ('zenoh', 'torch') if m in sys.modules))")
     out = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_example_publish_config_validates():
+    from conftest import arborseg
+
+    p = arborseg("validate", ROOT / "deploy" / "zenoh" / "edge-publish.toml", timeout=60)
+    assert p.returncode == 0, p.stderr
