@@ -14,6 +14,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
     "hha": ("edge.bench.hha", "HHA encoding (gupta with gravity estimation, normalized with gravity given) vs a straightforward baseline"),
     "cleanup": ("edge.bench.cleanup", "depth cleanup (range, flying pixels, median, hole fill) vs a straightforward baseline"),
+    "zenoh": ("edge.bench.zenoh", "labels published at 30 Hz over zenoh, received in another process: latency"),
 }
 
 
