@@ -51,7 +51,7 @@ def default_tree() -> list:
 def camera_pose(distance: float, azimuth: float, height: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
     """Camera-to-world 4x4 for a camera on a circle around the trunk, looking at it.
 
-    pitch > 0 tilts the optical axis up; roll turns the image clockwise.
+    pitch > 0 tilts the optical axis down (towards the ground); roll turns the camera about its axis.
     """
     pos = np.array([distance * math.cos(azimuth), distance * math.sin(azimuth), height])
     fwd = np.array([-math.cos(azimuth), -math.sin(azimuth), 0.0])
@@ -61,7 +61,7 @@ def camera_pose(distance: float, azimuth: float, height: float, pitch: float = 0
     down = np.cross(fwd, right)
     r = np.stack([right, down, fwd], axis=1)  # columns = camera axes in world
     cp, sp = math.cos(pitch), math.sin(pitch)
-    # pitch: rotate about camera x; positive pitch looks up (forward gains +z, i.e. -y_cam)
+    # pitch: rotate about camera x; positive pitch looks down (forward gains +y_cam, i.e. -z world)
     rx = np.array([[1, 0, 0], [0, cp, sp], [0, -sp, cp]])
     cr, sr = math.cos(roll), math.sin(roll)
     rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])

@@ -93,6 +93,13 @@ def test_info_document_names_keys_encodings_and_palette():
 
 def test_stats_window_fps_latency_gaps_and_period():
     w = StatsWindow(1.0, model="m", classes="tree6/v1")
+    w.add(9.5, 0, 1000, latency_ms=1.0, encode_ms=1.0, marks={}, fractions={})
+    assert w.due(9.5)  # the first document goes out with the first frame
+    first = w.emit(9.5)
+    assert first["frames"] == 1 and first["fps"] is None and first["model"] == "m"
+    w.add(9.9, 0, 1000, latency_ms=1.0, encode_ms=1.0, marks={}, fractions={})  # seq 0 again: not a gap
+    assert not w.due(9.9)
+    w.emit(10.0)
     for i, seq in enumerate([0, 1, 2, 5, 6]):
         w.add(10.0 + 0.2 * i, seq, 1000 + seq, latency_ms=2.0 + i, encode_ms=1.0,
               marks={"infer": (0, 4_000_000)}, fractions={"leaf": 0.1 * i})
@@ -101,7 +108,7 @@ def test_stats_window_fps_latency_gaps_and_period():
     assert w.due(11.0)
     doc = w.emit(11.0)
     assert doc["fps"] == pytest.approx(5.0)
-    assert doc["frames"] == 5 and doc["seq"] == 6
+    assert doc["frames"] == 7 and doc["seq"] == 6
     assert doc["drops"] == {"upstream_seq_gaps": 2, "frames_without_labels": 1}
     assert doc["latency_ms"]["capture_to_publish_p50"] == pytest.approx(4.0)
     assert doc["latency_ms"]["stages_p50"] == {"infer": pytest.approx(4.0)}

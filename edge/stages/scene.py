@@ -26,7 +26,7 @@ class SceneConfig:
     distance_max: float = 5.0
     height_min: float = 1.2
     height_max: float = 2.5
-    #: camera pitch in degrees (positive looks up)
+    #: camera pitch in degrees (positive looks down, negative up)
     pitch_deg: float = 0.0
     #: frames per second to pace to (0 = as fast as possible)
     fps: float = 0.0

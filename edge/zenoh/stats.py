@@ -26,6 +26,7 @@ class StatsWindow:
         self.counters: dict[str, int] = defaultdict(int)
         self._last_seq: int | None = None
         self._start: float | None = None
+        self._docs = 0
         self._reset()
 
     def _reset(self) -> None:
@@ -63,7 +64,9 @@ class StatsWindow:
         return self._n > 0
 
     def due(self, now_s: float) -> bool:
-        return self._start is not None and now_s - self._start >= self.period_s
+        # The first document goes out with the first frame, so a ground station sees the
+        # model and class table at once rather than a period later.
+        return self._start is not None and (self._docs == 0 or now_s - self._start >= self.period_s)
 
     def emit(self, now_s: float) -> dict:
         """The document for the window that ends now; starts the next window."""
@@ -73,7 +76,7 @@ class StatsWindow:
             "seq": self._seq,
             "t_capture_ns": self._t_capture_ns,
             "window_s": elapsed,
-            "fps": self._n / elapsed,
+            "fps": self._n / elapsed if elapsed >= 0.05 else None,
             "frames": self.frames_total,
             "latency_ms": {
                 "capture_to_publish_p50": _p(self._latency_ms, 50),
@@ -87,5 +90,6 @@ class StatsWindow:
             "model": self.model,
         }
         self._start = now_s
+        self._docs += 1
         self._reset()
         return doc
