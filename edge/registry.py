@@ -10,6 +10,8 @@ KINDS: dict[str, str] = {
     # sources
     "recorded": "edge.stages.recorded:RecordedSource",
     "scene": "edge.stages.scene:AnalyticSceneSource",
+    "oakd": "edge.stages.oakd:OakdSource",
+    "kinect2": "edge.stages.kinect2:Kinect2Source",
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",
