@@ -91,11 +91,16 @@ class OakStreams:
             return None
         return group["rgb"], group["depth"]
 
-    def imu_messages(self) -> list:
+    def imu_messages(self, wait_s: float = 0.0) -> list:
+        """IMU batches queued so far; with ``wait_s``, wait that long for a first one if none is queued."""
         if self.imu_queue is None:
             return []
         try:
-            return list(self.imu_queue.tryGetAll())
+            got = list(self.imu_queue.tryGetAll())
+            if not got and wait_s > 0:
+                first = self.imu_queue.get(timeout=timedelta(seconds=wait_s))
+                got = ([first] if first is not None else []) + list(self.imu_queue.tryGetAll())
+            return got
         except Exception:  # noqa: BLE001 - a closed IMU queue only means no new samples
             return []
 

@@ -77,6 +77,10 @@ class OakdConfig:
             raise ValueError("record_mcap: cannot record MCAP while replaying (use `arborseg record` to keep frames)")
 
 
+#: how long the first frame after (re)opening waits for the first IMU sample
+IMU_FIRST_WAIT_S = 0.5
+
+
 class OakdSource:
     ROLE = "source"
     Config = OakdConfig
@@ -163,7 +167,10 @@ class OakdSource:
         from ..cameras.oakd_convert import accel_samples, frame_from_messages
         from ..cameras.reconnect import missed_frames
 
-        for t, a in accel_samples(streams.imu_messages()):
+        # right after (re)opening, the first colour/depth pair can beat the first IMU batch
+        # to the host: wait a little for it rather than hand out a frame without gravity
+        first_wait = IMU_FIRST_WAIT_S if self.gravity.samples == 0 and streams.imu_queue is not None else 0.0
+        for t, a in accel_samples(streams.imu_messages(first_wait)):
             self.gravity.update(a, t)
         now = time.monotonic_ns()
         stamp = timedelta_ns(depth_msg.getTimestamp())
