@@ -10,6 +10,8 @@ PIP := $(PY) -m pip --disable-pip-version-check -q
 APT_TEST := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 chromium
 TORCH := torch==2.13.0
 MAVPROXY := MAVProxy==1.8.75
+# depthai warns "USB protocol not available" on every import where there is no USB (CI, containers)
+export DEPTHAI_LEVEL ?= error
 
 .PHONY: demo test venv venv-test apt-test clean bench
 
@@ -24,7 +26,7 @@ $(VENV)/.stamp-core: pyproject.toml | $(VENV)/bin/python
 
 $(VENV)/.stamp-test: pyproject.toml $(VENV)/.stamp-core
 	$(PIP) install "$(TORCH)"
-	$(PIP) install -e ".[dev,train,sim]" "$(TORCH)"
+	$(PIP) install -e ".[dev,train,sim,oakd]" "$(TORCH)"
 	$(PIP) install --no-deps "$(MAVPROXY)"
 	touch $@
 
