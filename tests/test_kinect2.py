@@ -217,3 +217,16 @@ def test_no_kinect_connected(monkeypatch):
     monkeypatch.setitem(sys.modules, "pylibfreenect2", fake_freenect2(serials=()))
     with pytest.raises(Exception, match="no Kinect v2 found"):
         Kinect2Source(Kinect2Config()).open(StageContext(name="kinect2"))
+
+
+def test_build_script_parses_and_explains_itself():
+    import subprocess
+
+    from conftest import ROOT
+
+    script = ROOT / "deploy" / "build-libfreenect2.sh"
+    assert subprocess.run(["bash", "-n", str(script)], timeout=10).returncode == 0
+    h = subprocess.run(["bash", str(script), "--help"], capture_output=True, text=True, timeout=10)
+    assert h.returncode == 0 and "--prefix" in h.stdout and "pylibfreenect2" in h.stdout
+    bad = subprocess.run(["bash", str(script), "--bogus"], capture_output=True, text=True, timeout=10)
+    assert bad.returncode == 2 and "unknown option: --bogus" in bad.stderr

@@ -67,3 +67,15 @@ def test_camera_configs_validate_without_devices_and_name_the_key():
     p = arborseg("validate", "--set", "graph.source=oakd", "--set", "oakd.replay=/x", "--set", "oakd.record_mcap=/y", timeout=20)
     assert p.returncode == 2 and "oakd.record_mcap" in p.stderr
     assert arborseg("validate", "--set", "graph.source=oakd", timeout=20).returncode == 0
+
+
+def test_bench_cameras_json():
+    import importlib.util
+
+    p = arborseg("bench", "cameras", "--json", "--repeat", "5", "--probes", "1", "--size", "64x48", timeout=60, env=ENV)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["name"] == "cameras" and r["n"] == 5 and r["size"] == "64x48"
+    assert r["median_ms"] > 0 and r["p99_ms"] >= r["median_ms"] and r["kinect2_convert_median_ms"] > 0
+    if importlib.util.find_spec("depthai"):
+        assert r["oakd_convert_ratio_vs_baseline"] > 0 and r["oakd_probe_median_ms"] > 0

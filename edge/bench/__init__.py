@@ -12,6 +12,7 @@ import numpy as np
 
 BENCHES: dict[str, tuple[str, str]] = {
     "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
+    "cameras": ("edge.bench.cameras", "camera sources' host-side conversion (oakd, kinect2) and the fast OAK probe"),
 }
 
 
