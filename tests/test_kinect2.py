@@ -200,7 +200,8 @@ def test_kinect2_device_timestamps_map_to_host_time_across_wrap(monkeypatch):
     frames = [src.read() for _ in range(3)]
     src.close()
     caps = [f.t_capture_ns for f in frames]
-    assert all(c <= time.monotonic_ns() for c in caps) and caps[0] <= t0 + 1e9
+    # the first frame has no earlier witness: its capture time is its receipt, after t0
+    assert t0 <= caps[0] and all(c <= time.monotonic_ns() for c in caps)
     # mapped through DeviceClock (its maths is tested in test_camera_math): never backwards across the wrap
     assert all(b > a for a, b in zip(caps, caps[1:]))
     assert src.clock.resets == 0  # the wrap was unwrapped, not taken for a device restart
