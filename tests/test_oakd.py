@@ -280,31 +280,43 @@ class StandInBackend:
                               platform="stand-in", meta={"width": W, "height": H, "fps": cfg.fps})
 
 
+def fake_index(frame):
+    """Which FakeCamera frame this is (its colour is unique per index)."""
+    for i in range(40):
+        if np.array_equal(frame.rgb, scene_frame(i)[0][..., ::-1]):
+            return i
+    raise AssertionError("unknown frame")
+
+
 def test_unplug_reconnects_with_backoff_and_counts_the_gap(tmp_path):
-    backend = StandInBackend(frames_per_session=(6, 6), absent_polls=2)
+    backend = StandInBackend(frames_per_session=(6, 10), absent_polls=2)
     cfg = OakdConfig(fps=30.0, frame_timeout_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.2,
                      reconnect_timeout_s=20.0, min_depth_m=0.0)
     src = OakdSource(cfg, backend=backend)
     counts = Counter()
     src.open(StageContext(name="oakd", count=counts))
     frames = []
-    t0 = time.monotonic()
-    while len(frames) < 10 and time.monotonic() - t0 < 30:
+    while True:  # read through the unplug until three frames of the second session have arrived
         f = src.read()
         assert f is not None
         frames.append(f)
+        if sum(fake_index(x) >= 6 for x in frames) >= 3:
+            break
     src.close()
     assert backend.opened == 2  # first session, then the reconnect
-    assert counts.counts["device_lost"] >= 1 and counts.counts["reconnects"] == 1
-    # frames resume after the gap; the gap (>= frame_timeout + two backoffs) is counted
-    assert counts.counts["gap_ms"] >= 500
-    assert counts.counts["gap_frames"] >= 15
-    assert [f.seq for f in frames] == list(range(10))  # seq continues across the reconnect
+    assert counts.counts["device_lost"] == 1 and counts.counts["reconnects"] == 1
+    assert backend.finds >= 4  # the probe was polled (with backoff) while the device was away
+    idx = [fake_index(f) for f in frames]
+    assert idx == sorted(idx) and idx[0] < 6 and idx[-1] >= 6  # frames resume after the gap, in order
+    assert [f.seq for f in frames] == list(range(len(frames)))  # seq continues across the reconnect
     caps = [f.t_capture_ns for f in frames]
     assert all(b > a for a, b in zip(caps, caps[1:]))
-    big_gaps = [b - a for a, b in zip(caps, caps[1:]) if b - a > 400e6]
-    assert len(big_gaps) == 1  # exactly one hole in the stream
-    assert backend.finds >= 4  # the probe was polled while the device was away
+    k = next(i for i, x in enumerate(idx) if x >= 6)
+    gap = caps[k] - caps[k - 1]
+    # the gap is at least the loss-detection timeout plus two backoff waits, and it is what got counted
+    assert gap >= (0.5 + 0.05 + 0.1) * 1e9
+    assert counts.counts["gap_ms"] == int(gap / 1e6)
+    assert counts.counts["gap_frames"] == round(gap * 30.0 / 1e9) - 1
 
 
 def test_device_that_never_returns_fails_after_reconnect_timeout():
