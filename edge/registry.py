@@ -14,6 +14,8 @@ KINDS: dict[str, str] = {
     "infer": "edge.stages.infer:InferenceStage",
     "cleanup": "edge.stages.cleanup:CleanupStage",
     "hha": "edge.stages.hha:HhaStage",
+    "oakd": "edge.stages.oakd:OakdSource",
+    "kinect2": "edge.stages.kinect2:Kinect2Source",
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",
