@@ -10,12 +10,12 @@ KINDS: dict[str, str] = {
     # sources
     "recorded": "edge.stages.recorded:RecordedSource",
     "scene": "edge.stages.scene:AnalyticSceneSource",
+    "oakd": "edge.stages.oakd:OakdSource",
+    "kinect2": "edge.stages.kinect2:Kinect2Source",
     # stages
     "infer": "edge.stages.infer:InferenceStage",
     "cleanup": "edge.stages.cleanup:CleanupStage",
     "hha": "edge.stages.hha:HhaStage",
-    "oakd": "edge.stages.oakd:OakdSource",
-    "kinect2": "edge.stages.kinect2:Kinect2Source",
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",
