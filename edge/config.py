@@ -249,7 +249,9 @@ def instantiate(cfg: PipelineConfig):
 
     g = cfg.graph
     src_name, src = make(g.source)
-    if g.reopen == "always" or (g.reopen == "auto" and getattr(src, "live", False)):
+    # A source with its own reconnect logic (oakd) is not wrapped twice under 'auto'.
+    auto = getattr(src, "live", False) and not getattr(src, "reconnects_itself", False)
+    if g.reopen == "always" or (g.reopen == "auto" and auto):
         src = ReopeningSource(src, ReopenPolicy(stall_s=g.stall_s, max_reopens=g.max_reopens))
     return Graph(
         source=(src_name, src),

@@ -126,6 +126,9 @@ class ReopeningSource:
     def interrupt(self) -> None:
         """The graph is stopping: leave any read or reopen loop now."""
         self._closing.set()
+        inner = getattr(self.inner, "interrupt", None)
+        if inner is not None:
+            inner()
 
     def close(self) -> None:
         self._closing.set()

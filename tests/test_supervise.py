@@ -88,3 +88,12 @@ def test_live_sources_are_wrapped_by_config():
     assert isinstance(g.source[1], ReopeningSource)
     g = instantiate(load_config(text=text.replace("live = true", "live = false")))
     assert not isinstance(g.source[1], ReopeningSource)
+
+
+def test_self_reconnecting_sources_are_not_wrapped_twice():
+    from edge.config import instantiate, load_config
+
+    g = instantiate(load_config(text='[graph]\nsource = "oakd"\nsinks = ["null"]\n'))
+    assert type(g.source[1]).__name__ == "OakdSource"
+    g = instantiate(load_config(text='[graph]\nsource = "kinect2"\nsinks = ["null"]\n'))
+    assert isinstance(g.source[1], ReopeningSource)

@@ -84,6 +84,8 @@ IMU_FIRST_WAIT_S = 0.5
 class OakdSource:
     ROLE = "source"
     Config = OakdConfig
+    #: reconnects with its own backoff after an unplug; the graph does not wrap it again
+    reconnects_itself = True
 
     def __init__(self, config: OakdConfig, backend=None) -> None:
         self.cfg = config
@@ -131,6 +133,10 @@ class OakdSource:
         with self._lock:
             self._streams = streams
         self.ctx.log.info("oakd: streaming %dx%d at %.0f fps (%s)", w, h, self.fps, streams.platform)
+
+    def interrupt(self) -> None:
+        """The graph is stopping: leave a frame wait or a reconnect loop now."""
+        self._closing.set()
 
     def close(self) -> None:
         self._closing.set()
