@@ -13,6 +13,7 @@ KINDS: dict[str, str] = {
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",
+    "mavlink": "edge.stages.mavlink_sink:MavlinkSink",
 }
 
 

@@ -1,0 +1,344 @@
+"""Sink 'mavlink': leaf-aware obstacle hints for the flight controller (docs/mavlink.md).
+
+Thin adapter: consume() only stores the newest frame (it never waits on the link), and
+two threads of its own do the talking:
+- the heartbeat thread sends HEARTBEAT at 1 Hz whether or not frames flow;
+- the sender thread, at fixed rates, takes the newest frame it has not used yet, skips
+  it if it is older than max_age_ms, computes the hint (edge.mavlink.obstacle,
+  edge.mavlink.leafgrid) and sends OBSTACLE_DISTANCE (+ optional DISTANCE_SENSOR),
+  NAMED_VALUE_FLOAT leaf_frac / wood_frac and the TUNNEL leaf grid.
+A lost link is counted (ctx.count: send_errors, connect_errors, reconnects) and
+re-opened in the background (edge.mavlink.link).
+"""
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..frame import Frame
+from ..stage import StageContext
+
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_DISTANCE_SENSOR_LASER = 0
+MAV_SENSOR_ROTATION_NONE = 0
+HEARTBEAT_PERIOD_S = 1.0
+KINDS = ("OBSTACLE_DISTANCE", "NAMED_VALUE_FLOAT", "TUNNEL")
+
+
+@dataclass
+class MavlinkConfig:
+    #: pymavlink connection string: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT, or a serial device
+    url: str = "udpout:127.0.0.1:14550"
+    #: serial baud rate (serial devices only)
+    baud: int = 921600
+    #: our system id: the autopilot's
+    system_id: int = 1
+    #: our component id (196 = MAV_COMP_ID_OBSTACLE_AVOIDANCE)
+    component_id: int = 196
+    #: OBSTACLE_DISTANCE per second (ArduPilot drops readings older than 500 ms)
+    obstacle_rate_hz: float = 15.0
+    #: never send a hint from a frame older than this (capture to send)
+    max_age_ms: float = 500.0
+    #: sectors across the horizontal field of view (1..72)
+    sectors: int = 24
+    #: camera yaw on the airframe, degrees clockwise from forward
+    mounting_yaw_deg: float = 0.0
+    #: vertical band of rows used for obstacles, fractions of the image height (0 = top)
+    band: list[float] = field(default_factory=lambda: [0.25, 0.75])
+    #: the robust minimum: this percentile of the obstacle pixels' distances in a sector
+    percentile: float = 5.0
+    #: fewer obstacle pixels than this in a sector count as no obstacle
+    min_pixels: int = 4
+    #: obstacle classes: "wood" (trunk, branch, twig) or "wood+leaf"
+    obstacles: str = "wood"
+    #: class table of the labels: tree6 (edge.classes.SIX) or tree4 (FOUR)
+    classes: str = "tree6"
+    #: "depth" (camera z, never farther than the true range) or "range" (horizontal distance)
+    metric: str = "depth"
+    min_distance_m: float = 0.3
+    max_distance_m: float = 10.0
+    #: what a sector that was looked at but holds no obstacle sends: max_plus_one or uint16_max
+    clear_value: str = "max_plus_one"
+    #: when a frame has no predicted labels, use its ground truth
+    use_gt_labels: bool = True
+    #: also send DISTANCE_SENSOR for the forward sector
+    distance_sensor: bool = False
+    #: NAMED_VALUE_FLOAT leaf_frac / wood_frac per second (1..5)
+    fractions_rate_hz: float = 2.0
+    #: leaf grid (TUNNEL) per second, and its size
+    grid_rate_hz: float = 2.0
+    grid_cols: int = 16
+    grid_rows: int = 12
+    #: TUNNEL target (0 = broadcast, so a GCS gets it through the autopilot's routing)
+    tunnel_target_system: int = 0
+    tunnel_target_component: int = 0
+    #: MAVLink 2 signing key file (32 bytes, 64 hex characters or a passphrase); "" = unsigned
+    key_file: str = ""
+    #: longest wait between reconnect attempts
+    reconnect_max_s: float = 5.0
+
+    def validate(self) -> None:
+        from ..mavlink.link import check_url
+
+        check_url(self.url)
+        for key in ("system_id", "component_id"):
+            if not 1 <= getattr(self, key) <= 255:
+                raise ValueError(f"{key}: expected 1..255, got {getattr(self, key)}")
+        if not 0 < self.obstacle_rate_hz <= 50:
+            raise ValueError(f"obstacle_rate_hz: expected (0, 50], got {self.obstacle_rate_hz}")
+        if not 0 < self.max_age_ms <= 500:
+            raise ValueError(f"max_age_ms: expected (0, 500] (ArduPilot's timeout), got {self.max_age_ms}")
+        if not 1 <= self.sectors <= 72:
+            raise ValueError(f"sectors: expected 1..72, got {self.sectors}")
+        if not -180 <= self.mounting_yaw_deg <= 180:
+            raise ValueError(f"mounting_yaw_deg: expected -180..180, got {self.mounting_yaw_deg}")
+        if len(self.band) != 2 or not 0 <= self.band[0] < self.band[1] <= 1:
+            raise ValueError(f"band: expected [top, bottom] with 0 <= top < bottom <= 1, got {self.band}")
+        if not 0 <= self.percentile <= 100:
+            raise ValueError(f"percentile: expected 0..100, got {self.percentile}")
+        if self.min_pixels < 1:
+            raise ValueError(f"min_pixels: expected >= 1, got {self.min_pixels}")
+        choices = {"obstacles": ("wood", "wood+leaf"), "classes": ("tree6", "tree4"),
+                   "metric": ("depth", "range"), "clear_value": ("max_plus_one", "uint16_max")}
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"{key}: expected one of {', '.join(allowed)}, got {getattr(self, key)!r}")
+        if not 0 < self.min_distance_m < self.max_distance_m <= 650:
+            raise ValueError(f"min_distance_m: expected 0 < min_distance_m < max_distance_m <= 650, "
+                             f"got {self.min_distance_m}, {self.max_distance_m}")
+        if not 1 <= self.fractions_rate_hz <= 5:
+            raise ValueError(f"fractions_rate_hz: expected 1..5, got {self.fractions_rate_hz}")
+        if not 0 < self.grid_rate_hz <= 15:
+            raise ValueError(f"grid_rate_hz: expected (0, 15], got {self.grid_rate_hz}")
+        if not (1 <= self.grid_cols <= 255 and 1 <= self.grid_rows <= 255):
+            raise ValueError(f"grid_cols: grid must be 1..255 cells per side, got {self.grid_cols}x{self.grid_rows}")
+        if self.key_file and not Path(self.key_file).is_file():
+            raise ValueError(f"key_file: {self.key_file}: signing key file not found")
+        if self.reconnect_max_s <= 0:
+            raise ValueError(f"reconnect_max_s: expected > 0, got {self.reconnect_max_s}")
+
+
+class MavlinkSink:
+    ROLE = "sink"
+    Config = MavlinkConfig
+
+    def __init__(self, config: MavlinkConfig) -> None:
+        self.cfg = config
+        self._latest: Frame | None = None
+        self._latest_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.link = None
+        # what went out: per message kind, hint age at send (ms) and send times (monotonic ns)
+        self.ages_ms = {k: collections.deque(maxlen=4096) for k in KINDS}
+        self.sent_ns = {k: collections.deque(maxlen=4096) for k in KINDS + ("HEARTBEAT",)}
+        self._geom_key = None
+        self._geom = None
+
+    # -- lifecycle -------------------------------------------------------------------
+    def open(self, ctx: StageContext) -> None:
+        from ..mavlink.link import Endpoint
+        from ..mavlink.signing import load_key, readable_by_others
+
+        self.ctx = ctx
+        c = self.cfg
+        key = None
+        if c.key_file:
+            key = load_key(c.key_file)
+            if readable_by_others(c.key_file):
+                ctx.log.warning("mavlink: signing key file %s is readable by group/others; chmod 600 it", c.key_file)
+            ctx.log.info("mavlink: signing outgoing messages with the key from %s", c.key_file)
+        self.link = Endpoint(c.url, baud=c.baud, system_id=c.system_id, component_id=c.component_id, key=key,
+                             count=ctx.count, log=ctx.log, retry_max_s=c.reconnect_max_s)
+        if not self.link.connect():
+            ctx.log.warning("mavlink: %s not reachable yet; retrying in the background", c.url)
+        self._stop.clear()
+        self._threads = [threading.Thread(target=self._heartbeat_loop, name=f"{ctx.name}:heartbeat", daemon=True),
+                         threading.Thread(target=self._sender_loop, name=f"{ctx.name}:sender", daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def consume(self, frame: Frame) -> None:
+        with self._latest_lock:
+            self._latest = frame
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads = []
+        if self.link is not None:
+            self.link.close()
+
+    # -- threads ---------------------------------------------------------------------
+    def _heartbeat_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            ok = self.link.send("HEARTBEAT", lambda mav: mav.heartbeat_encode(
+                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
+            if ok:
+                self.ctx.count("heartbeat_sent", 1)
+                self.sent_ns["HEARTBEAT"].append(time.monotonic_ns())
+            next_t += HEARTBEAT_PERIOD_S
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def _sender_loop(self) -> None:
+        c = self.cfg
+        period = {"OBSTACLE_DISTANCE": 1.0 / c.obstacle_rate_hz, "NAMED_VALUE_FLOAT": 1.0 / c.fractions_rate_hz,
+                  "TUNNEL": 1.0 / c.grid_rate_hz}
+        send = {"OBSTACLE_DISTANCE": self._send_obstacles, "NAMED_VALUE_FLOAT": self._send_fractions,
+                "TUNNEL": self._send_grid}
+        now = time.monotonic()
+        due = dict.fromkeys(KINDS, now)
+        used: dict[str, tuple[int, int] | None] = dict.fromkeys(KINDS)
+        while not self._stop.is_set():
+            try:
+                self.link.poll()
+                now = time.monotonic()
+                for kind in KINDS:
+                    if now < due[kind]:
+                        continue
+                    # keep the fixed rate, but after a stall start afresh instead of bursting
+                    due[kind] = due[kind] + period[kind] if now - due[kind] < period[kind] else now + period[kind]
+                    with self._latest_lock:
+                        frame = self._latest
+                    if frame is None or used[kind] == (frame.seq, frame.t_capture_ns):
+                        continue
+                    used[kind] = (frame.seq, frame.t_capture_ns)
+                    age_ms = (time.monotonic_ns() - frame.t_capture_ns) / 1e6
+                    if age_ms > c.max_age_ms:
+                        self.ctx.count("stale_skipped", 1)
+                        continue
+                    send[kind](frame)
+            except Exception as exc:  # noqa: BLE001 - a bad frame must not kill the hints for good
+                self.ctx.count("hint_errors", 1)
+                self.ctx.log.error("mavlink: hint failed: %s: %s", type(exc).__name__, exc)
+            self._stop.wait(max(0.0, min(due.values()) - time.monotonic()))
+
+    # -- hints -----------------------------------------------------------------------
+    def _inputs(self, frame: Frame):
+        labels = frame.labels if frame.labels is not None else (frame.gt_labels if self.cfg.use_gt_labels else None)
+        if labels is None:
+            self.ctx.count("no_labels", 1)
+        depth = frame.depth_clean if frame.depth_clean is not None else frame.depth
+        return depth, labels
+
+    def _class_ids(self):
+        from ..mavlink.obstacle import LEAF_IDS, WOOD_IDS
+
+        wood, leaf = WOOD_IDS[self.cfg.classes], LEAF_IDS[self.cfg.classes]
+        return wood, leaf, (wood + leaf if self.cfg.obstacles == "wood+leaf" else wood)
+
+    def _geometry(self, frame: Frame):
+        from ..mavlink.obstacle import sector_geometry
+
+        key = (frame.intrinsics, self.cfg.sectors, self.cfg.mounting_yaw_deg)
+        if key != self._geom_key:
+            self._geom_key, self._geom = key, sector_geometry(frame.intrinsics, self.cfg.sectors,
+                                                              self.cfg.mounting_yaw_deg)
+        return self._geom
+
+    def _sent(self, kind: str, frame: Frame, n: int = 1) -> None:
+        t = time.monotonic_ns()
+        self.ages_ms[kind].append((t - frame.t_capture_ns) / 1e6)
+        self.sent_ns[kind].append(t)
+
+    def obstacle_message(self, frame: Frame):
+        """The OBSTACLE_DISTANCE fields for ``frame`` (None without labels or when nothing was seen)."""
+        from ..mavlink.obstacle import UINT16_MAX, encode_distances, obstacle_message, sector_distances
+
+        c = self.cfg
+        depth, labels = self._inputs(frame)
+        if labels is None:
+            return None
+        geom = self._geometry(frame)
+        _, _, obstacle_ids = self._class_ids()
+        dist, seen = sector_distances(depth, labels, frame.intrinsics, geom, obstacle_ids, band=tuple(c.band),
+                                      percentile=c.percentile, min_pixels=c.min_pixels, metric=c.metric)
+        lo, hi = int(round(c.min_distance_m * 100)), int(round(c.max_distance_m * 100))
+        cm = encode_distances(dist, seen, lo, hi, clear_value=c.clear_value)
+        if all(v == UINT16_MAX for v in cm):
+            self.ctx.count("nothing_seen", 1)
+            return None
+        return obstacle_message(frame.t_capture_ns // 1000, geom, cm, lo, hi, sensor_type=MAV_DISTANCE_SENSOR_LASER)
+
+    def _send_obstacles(self, frame: Frame) -> None:
+        from ..mavlink.rules import check_obstacle_distance
+
+        msg = self.obstacle_message(frame)
+        if msg is None:
+            return
+        bad = check_obstacle_distance(msg.to_dict())
+        if bad:  # never put a message on the wire that the autopilot would drop
+            self.ctx.count("rule_violations", 1)
+            self.ctx.log.error("mavlink: OBSTACLE_DISTANCE not sent, it breaks ArduPilot's rules: %s", "; ".join(bad))
+            return
+        m = msg
+        if self.link.send("OBSTACLE_DISTANCE", lambda mav: mav.obstacle_distance_encode(
+                m.time_usec, m.sensor_type, m.distances, m.increment, m.min_distance, m.max_distance,
+                m.increment_f, m.angle_offset, m.frame)):
+            self.ctx.count("obstacle_distance_sent", 1)
+            self._sent("OBSTACLE_DISTANCE", frame)
+        if self.cfg.distance_sensor:
+            self._send_forward(frame, msg)
+
+    def _send_forward(self, frame: Frame, msg) -> None:
+        from ..mavlink.obstacle import UINT16_MAX, band_rows
+
+        j = self._geometry(frame).forward_sector()
+        if j is None or msg.distances[j] == UINT16_MAX:
+            return
+        intr = frame.intrinsics
+        r0, r1 = band_rows(intr.height, tuple(self.cfg.band))
+        vfov = math.atan((r1 - 0.5 - intr.cy) / intr.fy) - math.atan((r0 - 0.5 - intr.cy) / intr.fy)
+        hfov = math.radians(msg.increment_f)
+        t_ms = (frame.t_capture_ns // 1_000_000) & 0xFFFFFFFF
+        if self.link.send("DISTANCE_SENSOR", lambda mav: mav.distance_sensor_encode(
+                t_ms, msg.min_distance, msg.max_distance, msg.distances[j], MAV_DISTANCE_SENSOR_LASER, 0,
+                MAV_SENSOR_ROTATION_NONE, 255, hfov, vfov)):
+            self.ctx.count("distance_sensor_sent", 1)
+
+    def _send_fractions(self, frame: Frame) -> None:
+        from ..mavlink.leafgrid import frame_fractions
+
+        _, labels = self._inputs(frame)
+        if labels is None:
+            return
+        wood, leaf, _ = self._class_ids()
+        leaf_frac, wood_frac = frame_fractions(labels, wood, leaf)
+        if math.isnan(leaf_frac):
+            return
+        t_ms = (frame.t_capture_ns // 1_000_000) & 0xFFFFFFFF
+        ok = self.link.send("NAMED_VALUE_FLOAT", lambda mav: mav.named_value_float_encode(t_ms, b"leaf_frac", leaf_frac))
+        ok = self.link.send("NAMED_VALUE_FLOAT", lambda mav: mav.named_value_float_encode(t_ms, b"wood_frac", wood_frac)) and ok
+        if ok:
+            self.ctx.count("named_value_float_sent", 2)
+            self._sent("NAMED_VALUE_FLOAT", frame)
+
+    def _send_grid(self, frame: Frame) -> None:
+        from ..mavlink.leafgrid import PAYLOAD_TYPE, TUNNEL_MAX, encode, leaf_grid
+
+        _, labels = self._inputs(frame)
+        if labels is None:
+            return
+        wood, leaf, _ = self._class_ids()
+        grid = leaf_grid(labels, self.cfg.grid_cols, self.cfg.grid_rows, wood, leaf, seq=frame.seq)
+        c = self.cfg
+        sent = 0
+        for payload in encode(grid):
+            padded = list(payload) + [0] * (TUNNEL_MAX - len(payload))
+            if self.link.send("TUNNEL", lambda mav, p=padded, n=len(payload): mav.tunnel_encode(
+                    c.tunnel_target_system, c.tunnel_target_component, PAYLOAD_TYPE, n, p)):
+                sent += 1
+        if sent:
+            self.ctx.count("tunnel_sent", sent)
+            self._sent("TUNNEL", frame)
