@@ -26,6 +26,7 @@ from ..frame import Intrinsics
 UINT16_MAX = 65535
 #: OBSTACLE_DISTANCE always carries 72 distances
 N_DISTANCES = 72
+CM_SLACK = 1e-3
 #: MAV_FRAME_BODY_FRD
 MAV_FRAME_BODY_FRD = 12
 #: class ids of the obstacle classes, per class table (edge.classes)
@@ -157,7 +158,9 @@ def encode_distances(
     out = [UINT16_MAX] * N_DISTANCES
     for j, (d, s) in enumerate(zip(dist_m, seen)):
         if np.isfinite(d):
-            cm = int(math.floor(d * 100.0 + 1e-9))
+            # depth is float32 (1.8 m is 1.79999995): a 1e-3 cm slack keeps whole
+            # centimetres whole; the bias (10 micrometres) is far below the sensor noise
+            cm = int(math.floor(d * 100.0 + CM_SLACK))
             out[j] = clear if cm > max_distance_cm else max(cm, min_distance_cm)
         elif s:
             out[j] = clear
