@@ -146,6 +146,7 @@ class Endpoint:
         self._backoff = min(self._backoff * 2, self.retry_max_s)
 
     def _drop(self, why: str) -> None:
+        self.count("link_lost", 1)
         conn, self._conn = self._conn, None
         try:
             conn.close()
