@@ -12,6 +12,7 @@ import numpy as np
 
 BENCHES: dict[str, tuple[str, str]] = {
     "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
+    "mavlink": ("edge.bench.mavlink", "hint rates and hint age at send: scene at 30 fps -> mavlink sink -> monitor"),
 }
 
 

@@ -1,0 +1,134 @@
+"""`arborseg bench mavlink`: hint rates and hint age while the full graph runs.
+
+The analytic scene source, paced at --fps like a camera (live, 'latest' edges), runs
+through the threaded runner into the mavlink sink, which sends over UDP loopback to
+`arborseg mavlink monitor --json` in its own process. Reported:
+- median_ms / p99_ms: OBSTACLE_DISTANCE hint age at send (frame capture -> on the wire);
+- fps: the OBSTACLE_DISTANCE rate achieved at the sender (configured: --rate);
+- per message kind: rate sent, rate received, age at send; age at receive (same host clock);
+- the cost of one obstacle hint and one leaf grid (pure functions, same frames), and the
+  ratio achieved / configured rate.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+
+import numpy as np
+
+from . import parse_size, stats, timings_ms
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--size", default="256x212", help="frame size WxH (default 256x212, Kinect depth halved)")
+    p.add_argument("--fps", type=float, default=30.0, help="camera rate of the scene source (default 30)")
+    p.add_argument("--rate", type=float, default=15.0, help="OBSTACLE_DISTANCE rate (default 15 Hz)")
+    p.add_argument("--seconds", type=float, default=6.0, help="how long the graph runs (default 6 s)")
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rate(ns) -> float | None:
+    a = np.asarray(ns, dtype=np.float64)
+    if a.size < 2 or a[-1] <= a[0]:
+        return None
+    return (a.size - 1) / ((a[-1] - a[0]) / 1e9)
+
+
+def _start_monitor(url: str, duration: float) -> subprocess.Popen:
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "mavlink", "monitor", url, "--json",
+                             "--duration", str(duration)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    line = proc.stderr.readline()  # "listening on ..." once the socket is bound (or an error)
+    if not line.startswith("listening"):
+        proc.kill()
+        raise RuntimeError(f"mavlink monitor did not start: {line}{proc.stderr.read()}")
+    return proc
+
+
+def run(args) -> dict:
+    from ..runner import Graph, GraphOptions, GraphRunner
+    from ..stage import StageContext
+    from ..stages.mavlink_sink import MavlinkConfig, MavlinkSink
+    from ..stages.scene import AnalyticSceneSource, SceneConfig
+    from ..mavlink import leafgrid, obstacle
+
+    w, h = parse_size(args.size)
+    if args.seconds <= 0 or args.fps <= 0 or args.rate <= 0:
+        raise ValueError("--seconds, --fps and --rate must be > 0")
+    port = _free_udp_port()
+    mon = _start_monitor(f"udpin:127.0.0.1:{port}", args.seconds + 4.0)
+    cfg = MavlinkConfig(url=f"udpout:127.0.0.1:{port}", obstacle_rate_hz=args.rate)
+    cfg.validate()
+    sink = MavlinkSink(cfg)
+    src = AnalyticSceneSource(SceneConfig(width=w, height=h, frames=0, fps=args.fps, live=True))
+    graph = Graph(source=("scene", src), sinks=[("mavlink", sink)])
+    # read the monitor's output while it runs: a full pipe would stall it and fake a late arrival
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(mon.stdout), daemon=True)
+    reader.start()
+    summary = GraphRunner(graph, GraphOptions(mode="threaded", duration_s=args.seconds)).run()
+    try:
+        mon.wait(timeout=args.seconds + 30)
+    finally:
+        if mon.poll() is None:
+            mon.kill()
+    reader.join(timeout=10)
+    events = [json.loads(x) for x in lines if x.strip()]
+    received = {}
+    for e in events:
+        received.setdefault(e["type"], []).append(e)
+
+    # cost of the pure hint maths on the same frames, measured in this process
+    probe = AnalyticSceneSource(SceneConfig(width=w, height=h, frames=8))
+    probe.open(StageContext("probe"))
+    frames = [probe.read() for _ in range(8)]
+    geom = obstacle.sector_geometry(frames[0].intrinsics, cfg.sectors, cfg.mounting_yaw_deg)
+    wood = obstacle.WOOD_IDS["tree6"]
+    it = iter(range(10**9))
+
+    def one_obstacle():
+        f = frames[next(it) % 8]
+        d, s = obstacle.sector_distances(f.depth, f.gt_labels, f.intrinsics, geom, wood, tuple(cfg.band))
+        obstacle.encode_distances(d, s, 30, 1000)
+
+    def one_grid():
+        f = frames[next(it) % 8]
+        leafgrid.encode(leafgrid.leaf_grid(f.gt_labels, cfg.grid_cols, cfg.grid_rows, wood, (5,)))
+
+    t_od = timings_ms(one_obstacle, 50)
+    t_grid = timings_ms(one_grid, 50)
+
+    ages = np.asarray(sink.ages_ms["OBSTACLE_DISTANCE"], dtype=np.float64)
+    if ages.size == 0:
+        raise RuntimeError(f"no OBSTACLE_DISTANCE was sent; sink counters: {summary['stages']['mavlink']['counters']}")
+    od_rate = _rate(sink.sent_ns["OBSTACLE_DISTANCE"])
+    rx_od = received.get("OBSTACLE_DISTANCE", [])
+    rx_age = np.asarray([e["age_ms"] for e in rx_od], dtype=np.float64)
+    result = stats("mavlink", ages, fps=od_rate)
+    result.update(
+        size=f"{w}x{h}", camera_fps=args.fps, seconds=args.seconds,
+        frames=summary["frames"], graph_fps=summary["fps"],
+        obstacle_rate_configured_hz=args.rate, obstacle_rate_ratio=(od_rate or 0.0) / args.rate,
+        sent_rate_hz={k: _rate(v) for k, v in sink.sent_ns.items()},
+        received={k: len(v) for k, v in received.items()},
+        received_obstacle_rate_hz=_rate([e["t_mono_ns"] for e in rx_od]),
+        age_at_send_p50_ms={k: (float(np.median(v)) if len(v) else None) for k, v in sink.ages_ms.items()},
+        obstacle_age_at_receive_p50_ms=float(np.median(rx_age)) if rx_age.size else None,
+        obstacle_age_at_receive_p99_ms=float(np.percentile(rx_age, 99)) if rx_age.size else None,
+        rule_violations=sum(len(e["violations"]) for e in rx_od),
+        obstacle_hint_compute_p50_ms=float(np.median(t_od)), leaf_grid_compute_p50_ms=float(np.median(t_grid)),
+        sink_counters=summary["stages"]["mavlink"]["counters"],
+        note="median_ms/p99_ms: OBSTACLE_DISTANCE hint age at send (capture -> sent), fps: its achieved send rate",
+    )
+    return result
