@@ -6,6 +6,8 @@ through the threaded runner into the mavlink sink, which sends over UDP loopback
 - median_ms / p99_ms: OBSTACLE_DISTANCE hint age at send (frame capture -> on the wire);
 - fps: the OBSTACLE_DISTANCE rate achieved at the sender (configured: --rate);
 - per message kind: rate sent, rate received, age at send; age at receive (same host clock);
+- scene_read_p50_ms: the source's read() (pacing sleep + ray-cast render): when graph_fps is
+  below --fps the render, not the sink, set the pace;
 - the cost of one obstacle hint and one leaf grid (pure functions, same frames), and the
   ratio achieved / configured rate.
 """
@@ -119,6 +121,7 @@ def run(args) -> dict:
     result.update(
         size=f"{w}x{h}", camera_fps=args.fps, seconds=args.seconds,
         frames=summary["frames"], graph_fps=summary["fps"],
+        scene_read_p50_ms=summary["stages"]["scene"]["p50_ms"],
         obstacle_rate_configured_hz=args.rate, obstacle_rate_ratio=(od_rate or 0.0) / args.rate,
         sent_rate_hz={k: _rate(v) for k, v in sink.sent_ns.items()},
         received={k: len(v) for k, v in received.items()},
