@@ -63,7 +63,11 @@ class StatusLine:
         s = m.summary()
         fps = "-" if s["fps"] is None else f"{s['fps']:.1f}"
         lat = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.1f}"
-        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {s['drops']}  latency p50 {lat} ms")
+        q = s.get("quality", {})
+        acc = f"  acc {q['tree_accuracy']:.3f}" if "tree_accuracy" in q else ""
+        leaf = q.get("class_fractions", {}).get("leaf")
+        leaf = f"  leaf {100 * leaf:.0f}%" if leaf is not None else ""
+        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {s['drops']}  latency p50 {lat} ms{acc}{leaf}")
         sys.stderr.flush()
         self.shown = True
 
@@ -84,18 +88,28 @@ def run_graph(cfg, args) -> int:
     except (ValueError, TypeError) as exc:
         error(str(exc))
         return 2
+    from ..sdnotify import SystemdNotifier
+
     status = StatusLine(enabled=sys.stderr.isatty() and not args.json)
+    systemd = SystemdNotifier()
+
+    def on_tick(metrics):
+        status(metrics)
+        systemd.on_tick(metrics)
+
     rc = 0
     summary = None
     with stop_on_signals(runner):
         try:
-            summary = runner.run(on_tick=status)
+            summary = runner.run(on_tick=on_tick)
         except GraphError as exc:
             status.done()
             error(str(exc))
             summary = runner.metrics.summary()
             summary["error"] = {"stage": exc.stage, "message": str(exc)}
             rc = 1
+    systemd.stopping()
+    systemd.close()
     status.done()
     if args.json:
         print(json.dumps(summary, indent=2))
