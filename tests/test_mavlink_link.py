@@ -307,3 +307,23 @@ def test_bench_mavlink_json():
     assert r["received"]["OBSTACLE_DISTANCE"] == r["sink_counters"]["obstacle_distance_sent"] > 10
     # hints older than max_age_ms (500) are never sent; the fixed rate is a cap
     assert 0 < r["median_ms"] <= r["p99_ms"] <= 500 and r["fps"] <= 15.5
+
+
+def test_predicted_labels_win_and_clean_depth_is_used():
+    from mavlink_helpers import known_arrays, known_intrinsics
+    from edge.frame import Frame
+
+    depth, lab = known_arrays()
+    f = Frame.create(seq=1, source_id="t", intrinsics=known_intrinsics(), rgb=np.zeros((48, 64, 3), np.uint8),
+                     depth=depth, gt_labels=lab)
+    counts: dict[str, int] = {}
+    sink = MavlinkSink(sink_config())
+    sink.ctx = StageContext("mavlink", count=lambda k, n=1: counts.__setitem__(k, counts.get(k, 0) + n))
+    assert sink.obstacle_message(f).distances == EXPECTED_WOOD  # no prediction: ground truth
+    pred = np.where(lab == 5, 2, lab).astype(np.uint8)  # the model calls the leaves wood
+    with_pred = f.derive(labels=pred)
+    assert sink.obstacle_message(with_pred).distances[2] == 120
+    clean = np.where(np.isfinite(depth), depth, np.float32(4.0)).astype(np.float32)  # sector 5 filled in
+    assert sink.obstacle_message(f.derive(depth_clean=clean)).distances[5] == 1001
+    sink.cfg.use_gt_labels = False
+    assert sink.obstacle_message(f) is None and counts["no_labels"] == 1

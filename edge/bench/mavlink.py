@@ -1,13 +1,14 @@
 """`arborseg bench mavlink`: hint rates and hint age while the full graph runs.
 
-The analytic scene source, paced at --fps like a camera (live, 'latest' edges), runs
+Analytic-scene frames, paced at --fps like a camera (live, 'latest' edges; rendered
+beforehand unless --render-live, as the ray-cast alone is slower than 30 fps here), run
 through the threaded runner into the mavlink sink, which sends over UDP loopback to
 `arborseg mavlink monitor --json` in its own process. Reported:
 - median_ms / p99_ms: OBSTACLE_DISTANCE hint age at send (frame capture -> on the wire);
 - fps: the OBSTACLE_DISTANCE rate achieved at the sender (configured: --rate);
 - per message kind: rate sent, rate received, age at send; age at receive (same host clock);
-- scene_read_p50_ms: the source's read() (pacing sleep + ray-cast render): when graph_fps is
-  below --fps the render, not the sink, set the pace;
+- source_read_p50_ms: the source's read() (pacing sleep, + the ray-cast render with
+  --render-live): when graph_fps is below --fps the source, not the sink, set the pace;
 - the cost of one obstacle hint and one leaf grid (pure functions, same frames), and the
   ratio achieved / configured rate.
 """
@@ -30,6 +31,12 @@ def add_arguments(p) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="camera rate of the scene source (default 30)")
     p.add_argument("--rate", type=float, default=15.0, help="OBSTACLE_DISTANCE rate (default 15 Hz)")
     p.add_argument("--seconds", type=float, default=6.0, help="how long the graph runs (default 6 s)")
+    p.add_argument("--render-live", action="store_true",
+                   help="ray-cast every frame in the source (on a loaded 2-core machine slower than 30 fps); "
+                        "default: render --unique frames first and replay them paced at --fps, like a camera")
+    p.add_argument("--unique", type=int, default=16, help="distinct scene frames rendered beforehand (default 16)")
+    p.add_argument("--bundle", metavar="DIR", help="put an 'infer' stage with this model bundle (an rgb-only model, "
+                   "there is no hha stage in this graph) before the sink, so hints come from predicted labels")
 
 
 def _free_udp_port() -> int:
@@ -73,8 +80,19 @@ def run(args) -> dict:
     cfg = MavlinkConfig(url=f"udpout:127.0.0.1:{port}", obstacle_rate_hz=args.rate)
     cfg.validate()
     sink = MavlinkSink(cfg)
-    src = AnalyticSceneSource(SceneConfig(width=w, height=h, frames=0, fps=args.fps, live=True))
-    graph = Graph(source=("scene", src), sinks=[("mavlink", sink)])
+    if args.render_live:
+        src = AnalyticSceneSource(SceneConfig(width=w, height=h, frames=0, fps=args.fps, live=True))
+    else:
+        from .pipeline import MemorySource, make_frames
+
+        src = MemorySource(make_frames(w, h, max(1, args.unique)), count=10**9, fps=args.fps)
+        src.live = True  # a camera: 'latest' edges, fresh capture time on every frame
+    stages = []
+    if args.bundle:
+        from ..stages.infer import InferConfig, InferenceStage
+
+        stages.append(("infer", InferenceStage(InferConfig(bundle=args.bundle))))
+    graph = Graph(source=("scene", src), stages=stages, sinks=[("mavlink", sink)])
     # read the monitor's output while it runs: a full pipe would stall it and fake a late arrival
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(mon.stdout), daemon=True)
@@ -121,7 +139,10 @@ def run(args) -> dict:
     result.update(
         size=f"{w}x{h}", camera_fps=args.fps, seconds=args.seconds,
         frames=summary["frames"], graph_fps=summary["fps"],
-        scene_read_p50_ms=summary["stages"]["scene"]["p50_ms"],
+        source="scene, rendered live" if args.render_live else f"{args.unique} scene frames replayed at --fps",
+        source_read_p50_ms=summary["stages"]["scene"]["p50_ms"],
+        infer_p50_ms=summary["stages"]["infer"]["p50_ms"] if args.bundle else None,
+        labels="predicted (infer stage)" if args.bundle else "ground truth of the scene",
         obstacle_rate_configured_hz=args.rate, obstacle_rate_ratio=(od_rate or 0.0) / args.rate,
         sent_rate_hz={k: _rate(v) for k, v in sink.sent_ns.items()},
         received={k: len(v) for k, v in received.items()},
