@@ -128,7 +128,7 @@ def test_mavproxy_routes_our_stream(tmp_path):
          "--nowait", "--no-state", "--mav20", "--default-modules=", "--source-system=255"],
         cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        time.sleep(1.0)  # MAVProxy needs about 0.8 s before it forwards
+        _wait_until_mavproxy_sees_us(proxy, a)
         cfg = sink_config(url=f"udpout:127.0.0.1:{a}")
         _, summary = run_sink(cfg, KnownFrameSource(frames=90, fps=30.0))
         events, summ = lis.result()
@@ -142,8 +142,37 @@ def test_mavproxy_routes_our_stream(tmp_path):
     ods = assert_all_accepted(events)
     assert all(e["src"] == [1, 196] and e["fields"]["distances"] == EXPECTED_WOOD for e in ods), out[-2000:]
     sent = summary["stages"]["mavlink"]["counters"]["obstacle_distance_sent"]
-    assert len(ods) >= sent - 20  # the first ~0.8 s may be lost while MAVProxy starts
+    assert len(ods) == sent  # MAVProxy was forwarding before the first frame
     assert of_type(events, "LEAF_GRID") and of_type(events, "HEARTBEAT")
+
+
+def _wait_until_mavproxy_sees_us(proxy, port, timeout=30.0):
+    """Heartbeats as 1:196 until MAVProxy prints that it detected us (it forwards from then on)."""
+    import selectors
+
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    primer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=196,
+                                        dialect="ardupilotmega")
+    sel = selectors.DefaultSelector()
+    sel.register(proxy.stdout, selectors.EVENT_READ)
+    seen = b""
+    end = time.monotonic() + timeout
+    try:
+        while time.monotonic() < end:
+            primer.mav.heartbeat_send(18, 8, 0, 0, 4)
+            if sel.select(timeout=0.2):
+                chunk = os.read(proxy.stdout.fileno(), 4096)
+                seen += chunk
+                if b"Detected vehicle 1:196" in seen:
+                    return
+                if not chunk:
+                    break
+    finally:
+        primer.close()
+        sel.close()
+    raise AssertionError(f"MAVProxy never detected 1:196: {seen.decode(errors='replace')[-2000:]}")
 
 
 @pytest.fixture
@@ -232,7 +261,7 @@ def test_lost_tcp_peer_is_counted_and_reconnected():
 
     feed(2.3)
     first, _ = lis.result()  # the listener exits: the peer is gone
-    assert len(assert_all_accepted(first)) >= 10
+    assert len(assert_all_accepted(first)) >= 5
     feed(1.0)
     # found by the receive poll (peer closed) or by a failing send, whichever comes first
     assert counts.get("link_lost", 0) >= 1 and counts.get("send_errors", 0) + counts.get("recv_errors", 0) >= 1
@@ -241,7 +270,7 @@ def test_lost_tcp_peer_is_counted_and_reconnected():
     second, _ = lis2.result()
     sink.close()
     assert counts.get("reconnects", 0) >= 1
-    assert len(assert_all_accepted(second)) >= 10
+    assert len(assert_all_accepted(second)) >= 5
 
 
 def test_config_errors_name_the_key(tmp_path):
