@@ -119,9 +119,12 @@ def test_heartbeat_flows_without_frames():
     assert not of_type(events, "OBSTACLE_DISTANCE")
 
 
-def test_mavproxy_routes_our_stream(tmp_path):
+@pytest.mark.parametrize("signed", [False, True])
+def test_mavproxy_routes_our_stream(tmp_path, signed):
     a, b = free_port(), free_port()
-    lis = Listener(f"udpin:127.0.0.1:{b}", duration=6.0)
+    key = tmp_path / "link.key"
+    key.write_text("shared passphrase\n")
+    lis = Listener(f"udpin:127.0.0.1:{b}", 6.0, *(("--key", str(key)) if signed else ()))
     mavproxy = os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
     proxy = subprocess.Popen(
         [sys.executable, mavproxy, f"--master=udpin:127.0.0.1:{a}", f"--out=udpout:127.0.0.1:{b}", "--daemon",
@@ -129,7 +132,7 @@ def test_mavproxy_routes_our_stream(tmp_path):
         cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         _wait_until_mavproxy_sees_us(proxy, a)
-        cfg = sink_config(url=f"udpout:127.0.0.1:{a}")
+        cfg = sink_config(url=f"udpout:127.0.0.1:{a}", key_file=str(key) if signed else "")
         _, summary = run_sink(cfg, KnownFrameSource(frames=90, fps=30.0))
         events, summ = lis.result()
     finally:
@@ -143,6 +146,7 @@ def test_mavproxy_routes_our_stream(tmp_path):
     assert all(e["src"] == [1, 196] and e["fields"]["distances"] == EXPECTED_WOOD for e in ods), out[-2000:]
     sent = summary["stages"]["mavlink"]["counters"]["obstacle_distance_sent"]
     assert len(ods) == sent  # MAVProxy was forwarding before the first frame
+    assert all(e["signature_ok"] for e in ods) == signed  # signed packets pass through MAVProxy unchanged
     assert of_type(events, "LEAF_GRID") and of_type(events, "HEARTBEAT")
 
 

@@ -201,3 +201,22 @@ def test_key_files(tmp_path):
     assert "secret" not in str(e.value) and "two" in str(e.value)
     with pytest.raises(KeyFileError, match="not found"):
         load_key(tmp_path / "missing")
+
+
+def test_monitor_lines_read_back_the_hints():
+    from edge.mavlink.monitor import describe
+
+    fields = ok_msg()
+    ev = {"type": "OBSTACLE_DISTANCE", "src": [1, 196], "fields": fields, "age_ms": 12.0,
+          "violations": rules.check_obstacle_distance(fields)}
+    line = describe(ev)
+    # readings 250 at -15.5 deg and 30 at -15.5 + 2 * 4.4 = -6.7 deg; 1001 means clear
+    assert "nearest 0.30 m at -6.7 deg" in line and "rules ok" in line and "1:196" in line
+    bad = dict(ev, violations=["frame: expected 12"])
+    assert "RULES BROKEN: frame: expected 12" in describe(bad)
+    _, lab = known_arrays()
+    g = leafgrid.leaf_grid(lab, 16, 12, (2, 3, 4), (5,), seq=4)
+    art = describe({"type": "LEAF_GRID", "src": [1, 196], "seq": 4, "cols": 16, "rows": 12,
+                    "leaf": g.leaf.tolist(), "wood": g.wood.tolist(), "free": g.free.tolist()})
+    rows = art.splitlines()[1:]
+    assert rows[0] == "............##.." and rows[3] == "####**..##..####"
