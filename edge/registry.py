@@ -20,6 +20,7 @@ KINDS: dict[str, str] = {
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",
     "zenoh": "edge.zenoh.publisher:ZenohPublisherSink",
+    "mavlink": "edge.stages.mavlink_sink:MavlinkSink",
 }
 
 

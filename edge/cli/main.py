@@ -22,6 +22,7 @@ CORE_VERBS = {
     "hha": ("edge.cli.hha_cmd", "encode depth PNGs as HHA / HA images (single frame or batch)"),
     "subscribe": ("edge.cli.subscribe_cmd", "ground station: receive what an edge publishes over zenoh"),
     "probe": ("edge.cli.probe_cmd", "list connected cameras, library versions and what is missing"),
+    "mavlink": ("edge.cli.mavlink_cmd", "MAVLink tools: monitor the hints a sink sends"),
 }
 # Core verbs that other issues add live in edge too; listed here as they land.
 EXTRA_CORE = {}
