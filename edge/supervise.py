@@ -4,7 +4,8 @@ A camera on a drone gets unplugged, its driver hangs, a USB hub browns out. The 
 must not stop for that: ``ReopeningSource`` wraps the real source, reads it with a stall
 timeout, and on a stall or an exception closes it and opens it again with exponential
 backoff. Frames then resume; the gap (reopens, stalls, errors, seconds without frames)
-is counted. Replay sources are not wrapped by default: a bad file there is an error to
+is counted. A read() that returns None still ends the stream: that is the source's
+own decision, not a fault. Replay sources are not wrapped by default: a bad file there is an error to
 report, not a fault to ride out.
 """
 from __future__ import annotations
@@ -88,11 +89,7 @@ class ReopeningSource:
                 self._reopen()
                 continue
             if kind == "frame":
-                if value is None and not self.live:
-                    return None  # a finite source ended
-                if value is not None:
-                    return value
-                self.ctx.log.warning("the source ended unexpectedly; reopening")
+                return value  # a frame, or None: the source itself says the stream is over
             else:
                 self.ctx.count("errors", 1)
                 self.ctx.log.warning("source failed (%s: %s); reopening", type(value).__name__, value)

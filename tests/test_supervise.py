@@ -49,7 +49,6 @@ def test_source_that_dies_or_stalls_is_reopened_and_frames_resume(frame_factory)
     cam = FlakyCamera(frame_factory, [["frame", "frame", "die"], ["frame", "stall"], ["frame", "frame", "frame", "end"]])
     counts = {}
     src = ReopeningSource(cam, ReopenPolicy(stall_s=0.3, backoff_initial_s=0.01))
-    src.live = False  # so the final "end" finishes the test
     src.open(StageContext("cam", count=lambda k, n=1: counts.__setitem__(k, counts.get(k, 0) + n)))
     seqs = []
     t0 = time.monotonic()
