@@ -99,7 +99,7 @@ class KnownFrameSource:
 def sink_config(**overrides):
     from edge.stages.mavlink_sink import MavlinkConfig
 
-    cfg = MavlinkConfig(sectors=8, band=[0.25, 0.75], min_distance_m=0.3, max_distance_m=10.0)
+    cfg = MavlinkConfig(sectors=8, band=[0.25, 0.75], min_distance_m=0.3, max_distance_m=10.0, clear_value="max_plus_one")
     for k, v in overrides.items():
         setattr(cfg, k, v)
     cfg.validate()

@@ -19,6 +19,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from ..frame import Frame
 from ..stage import StageContext
 
@@ -63,8 +65,9 @@ class MavlinkConfig:
     metric: str = "depth"
     min_distance_m: float = 0.3
     max_distance_m: float = 10.0
-    #: what a sector that was looked at but holds no obstacle sends: max_plus_one or uint16_max
-    clear_value: str = "max_plus_one"
+    #: what a sector that was looked at but holds no obstacle sends: uint16_max (the issue's ArduPilot
+    #: convention, ignored by ArduPilot) or max_plus_one (common.xml's "no obstacle"; PX4 reads 65535 as no data)
+    clear_value: str = "uint16_max"
     #: when a frame has no predicted labels, use its ground truth
     use_gt_labels: bool = True
     #: also send DISTANCE_SENSOR for the forward sector
@@ -266,7 +269,7 @@ class MavlinkSink:
                                       percentile=c.percentile, min_pixels=c.min_pixels, metric=c.metric)
         lo, hi = int(round(c.min_distance_m * 100)), int(round(c.max_distance_m * 100))
         cm = encode_distances(dist, seen, lo, hi, clear_value=c.clear_value)
-        if all(v == UINT16_MAX for v in cm):
+        if not np.any(seen):
             self.ctx.count("nothing_seen", 1)
             return None
         return obstacle_message(frame.t_capture_ns // 1000, geom, cm, lo, hi, sensor_type=MAV_DISTANCE_SENSOR_LASER)
