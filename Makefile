@@ -6,8 +6,9 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
-# apt packages the tests need: EGL/Mesa for the headless renderer, chromium for the browser test
-APT_TEST := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 chromium
+# apt packages the tests need: EGL/Mesa for the headless renderer, chromium for the browser test,
+# systemd for `systemd-analyze verify` of the units
+APT_TEST := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 chromium systemd
 TORCH := torch==2.13.0
 MAVPROXY := MAVProxy==1.8.75
 
