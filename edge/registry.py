@@ -10,6 +10,7 @@ KINDS: dict[str, str] = {
     # sources
     "recorded": "edge.stages.recorded:RecordedSource",
     "scene": "edge.stages.scene:AnalyticSceneSource",
+    "flaky_scene": "edge.stages.flaky_scene:FlakySceneSource",
     # stages
     "infer": "edge.stages.infer:InferenceStage",
     # sinks

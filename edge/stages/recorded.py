@@ -65,6 +65,8 @@ class RecordedSource:
         self._t0_host = 0
         if self._bad_seen:
             ctx.count("bad_frames", self._bad_seen)
+            for bad in self.reader.bad:
+                ctx.log.warning("skipping bad frame: %s: %s", bad.where, bad.reason)
 
     def read(self) -> Frame | None:
         r = self.reader
