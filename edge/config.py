@@ -212,6 +212,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         if not isinstance(table, dict):
             raise ConfigError(f"{name}: expected a table of stage settings, got {type(table).__name__}")
         kind = table.get("kind", name)
+        if not isinstance(kind, str):
+            raise ConfigError(f"{name}.kind: expected a string, got {type(kind).__name__} {kind!r}")
         if kind not in KINDS:
             raise ConfigError(f"{name}: unknown stage kind {kind!r} (known: {', '.join(sorted(KINDS))})")
         cls = resolve(kind)

@@ -83,7 +83,16 @@ def load_bundle(path: str | Path) -> ModelBundle:
         raise BundleError(f"{mj}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
         raise BundleError(f"{mj}: expected a JSON object")
-    where = str(mj)
+    try:
+        return _parse_meta(p, meta, str(mj))
+    except BundleError:
+        raise
+    except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
+        # a value of the wrong JSON type somewhere (a string for a number, a list for an object)
+        raise BundleError(f"{mj}: malformed model.json ({type(exc).__name__}: {exc})") from None
+
+
+def _parse_meta(p: Path, meta: dict, where: str) -> ModelBundle:
     if meta.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{where}: format is {meta.get('format')!r}, expected {BUNDLE_FORMAT!r}")
     if int(meta.get("version", 0)) > BUNDLE_VERSION:

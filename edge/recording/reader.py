@@ -52,6 +52,20 @@ class RecordingReader:
             raise RecordingError(f"{meta_path}: missing file (is {self.path} a recording?)") from None
         except json.JSONDecodeError as exc:
             raise RecordingError(f"{meta_path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+        except UnicodeDecodeError as exc:
+            raise RecordingError(f"{meta_path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        if not isinstance(self.meta, dict):
+            raise RecordingError(f"{meta_path}: expected a JSON object, got {type(self.meta).__name__}")
+        try:
+            self._read_meta(meta_path)
+        except RecordingError:
+            raise
+        except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
+            # a value of the wrong JSON type (a string for a number, a list for an object)
+            raise RecordingError(f"{meta_path}: malformed ({type(exc).__name__}: {exc})") from None
+        self.entries = self._load_index()
+
+    def _read_meta(self, meta_path: Path) -> None:
         if self.meta.get("format") != FORMAT:
             raise RecordingError(f"{meta_path}: format is {self.meta.get('format')!r}, expected {FORMAT!r}")
         try:
@@ -63,7 +77,6 @@ class RecordingReader:
             raise RecordingError(str(exc)) from None
         self.classes: ClassTable = table_from_dict(self.meta["classes"]) if "classes" in self.meta else SIX
         self.source_id = str(self.meta.get("source_id", self.path.name))
-        self.entries = self._load_index()
 
     def _load_index(self) -> list[dict]:
         index = self.path / "frames.jsonl"
@@ -105,7 +118,15 @@ class RecordingReader:
 
     def load(self, i: int) -> RecordedFrame:
         """Load entry ``i``; raises RecordingError naming the file on bad data."""
-        e = self.entries[i]
+        try:
+            return self._load(self.entries[i])
+        except RecordingError:
+            raise
+        except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
+            e = self.entries[i]
+            raise RecordingError(f"{e['_where']}: malformed index entry ({type(exc).__name__}: {exc})") from None
+
+    def _load(self, e: dict) -> RecordedFrame:
         rgb = read_png(self.path / e["rgb"], "rgb")
         depth = png16_to_depth(read_png(self.path / e["depth"], "depth16"), self.depth_scale)
         labels = read_png(self.path / e["labels"], "label8") if e.get("labels") else None
