@@ -19,6 +19,7 @@ CORE_VERBS = {
     "validate": ("edge.cli.validate_cmd", "check a config file without running it"),
     "bench": ("edge.cli.bench_cmd", "benchmarks: print timing figures (--json for one JSON object)"),
     "demo": ("edge.cli.demo_cmd", "replay the bundled recording through the default graph"),
+    "doctor": ("edge.cli.doctor_cmd", "check a deployed box: libraries, cameras, model bundle, zenoh, MAVLink"),
 }
 # Core verbs that other issues add live in edge too; listed here as they land.
 EXTRA_CORE = {}
