@@ -164,6 +164,20 @@ if [ "$UNINSTALL" = 1 ]; then
 fi
 
 # -- install ---------------------------------------------------------------------------
+# The manifest is written on every exit, so a step that fails half-way (pip without network)
+# still leaves a record that --uninstall can undo. Written only when it changes, so a second
+# run leaves the tree untouched.
+write_manifest() {
+    [ -d "$ROOT$OPT" ] || return 0
+    local tmp; tmp=$(mktemp)
+    printf '%s\n' "${NEW[@]}" | sort -u > "$tmp"
+    if [ ! -f "$ROOT$MANIFEST" ] || ! cmp -s "$tmp" "$ROOT$MANIFEST"; then
+        install -m 644 "$tmp" "$ROOT$MANIFEST"
+        CHANGED=1
+    fi
+    rm -f "$tmp"
+}
+trap write_manifest EXIT
 [ -z "$ROOT" ] || mkdir -p "$ROOT"
 for d in "${OLD_DIRS[@]}"; do note "dir $d"; done
 make_dir "$OPT"
@@ -188,16 +202,18 @@ for e in "${OLD_EXTRA[@]}"; do note "$e"; done  # the venv, link and user of an 
 if [ "$VENV" = 1 ]; then
     "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
         || die "$PYTHON is older than 3.11 (choose another with --python)"
+    pipargs=(--disable-pip-version-check -q)
+    [ -n "$WHEELHOUSE" ] && pipargs+=(--no-index --find-links "$WHEELHOUSE")
+    printf '%s\n' "${NEW[@]}" | grep -qx "tree $OPT/venv" || note "tree $OPT/venv"
     if [ ! -x "$ROOT$OPT/venv/bin/python" ]; then
         "$PYTHON" -m venv "$ROOT$OPT/venv"
+        # a fresh venv's setuptools may be too old for pyproject metadata (PEP 639 license)
+        "$ROOT$OPT/venv/bin/python" -m pip install "${pipargs[@]}" --upgrade "pip>=24" "setuptools>=68" wheel
         say "created $OPT/venv"
         CHANGED=1
     fi
-    printf '%s\n' "${NEW[@]}" | grep -qx "tree $OPT/venv" || note "tree $OPT/venv"
     spec="$REPO"
     [ -n "$EXTRAS" ] && spec="$REPO[$EXTRAS]"
-    pipargs=(--disable-pip-version-check -q)
-    [ -n "$WHEELHOUSE" ] && pipargs+=(--no-index --find-links "$WHEELHOUSE")
     # pip is itself idempotent: an unchanged checkout reinstalls nothing it already has.
     "$ROOT$OPT/venv/bin/python" -m pip install "${pipargs[@]}" "$spec"
     say "venv $OPT/venv holds arborseg${EXTRAS:+ with extras $EXTRAS}"
@@ -223,15 +239,7 @@ if live; then
     systemctl daemon-reload
 fi
 
-# Write the manifest only when it changes, so a second run leaves the tree untouched.
-sorted=$(printf '%s\n' "${NEW[@]}" | sort -u)
-tmp=$(mktemp)
-printf '%s\n' "$sorted" > "$tmp"
-if [ ! -f "$ROOT$MANIFEST" ] || ! cmp -s "$tmp" "$ROOT$MANIFEST"; then
-    install -m 644 "$tmp" "$ROOT$MANIFEST"
-    CHANGED=1
-fi
-rm -f "$tmp"
+write_manifest
 
 if live; then
     for p in "${ENABLE[@]}"; do
