@@ -9,7 +9,8 @@ the process for leaks.
 The run is `arborseg run --set recorded.loop=true --set recorded.rate=fast --duration S`. Every
 --interval seconds the script samples the child's resident memory (VmRSS) and its open file
 descriptors (/proc/PID/fd). Growth is measured from the end of the warm-up (the latency windows
-and allocator pools are full by then) to the median of the last samples. It passes when memory
+and allocator pools are full by then) to the last samples: RSS as the median of three samples,
+fds as the fewest of three (a frame's file open at the instant of a sample is not a leak). It passes when memory
 grows by less than --max-growth percent and the fd count does not grow.
 """
 from __future__ import annotations
@@ -67,9 +68,10 @@ def growth(samples: list[tuple[float, int, int, int]], warmup_s: float) -> dict:
     head, tail = after[:3], after[-3:]
     base_t = head[0][0]
     base_rss = statistics.median(s[1] for s in head)
-    base_fds = max(s[2] for s in head)
+    # the fewest fds in a window: a file open for a frame at the instant of a sample is no leak
+    base_fds = min(s[2] for s in head)
     end_rss = statistics.median(s[1] for s in tail)
-    end_fds = max(s[2] for s in tail)
+    end_fds = min(s[2] for s in tail)
     return {
         "rss_start_mb": base_rss / 1024, "rss_end_mb": end_rss / 1024, "rss_max_mb": max(s[1] for s in samples) / 1024,
         "memory_growth_pct": 100.0 * (end_rss - base_rss) / base_rss,
@@ -88,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=float, default=60.0, help="seconds before the memory baseline is taken (default 60)")
     p.add_argument("--max-growth", type=float, default=5.0, help="memory growth limit in percent (default 5)")
     p.add_argument("--json", action="store_true", help="print one JSON object (and the progress on stderr)")
+    p.add_argument("--samples", metavar="CSV", help="also write every sample (t_s, rss_kb, fds, threads) to this file")
     args = p.parse_args(argv)
     if args.minutes <= 0 or args.interval <= 0:
         p.error("--minutes and --interval must be > 0")
@@ -120,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     if len(samples) < 3:
         print("soak: too few samples; run longer or sample more often (--interval)", file=sys.stderr)
         return 2
+    if args.samples:
+        Path(args.samples).write_text("t_s,rss_kb,fds,threads\n" + "".join(f"{t:.1f},{r},{f},{th}\n" for t, r, f, th in samples))
     summary = json.loads(stdout)
     result = {"name": "soak", "minutes": args.minutes, "graph": "recorded(loop) -> " + ("infer -> " if args.bundle else "") + "null",
               "frames": summary["frames"], "fps": summary["fps"], "samples": len(samples),
