@@ -12,6 +12,7 @@ KINDS: dict[str, str] = {
     "scene": "edge.stages.scene:AnalyticSceneSource",
     "oakd": "edge.stages.oakd:OakdSource",
     "kinect2": "edge.stages.kinect2:Kinect2Source",
+    "flaky_scene": "edge.stages.flaky_scene:FlakySceneSource",
     # stages
     "infer": "edge.stages.infer:InferenceStage",
     "cleanup": "edge.stages.cleanup:CleanupStage",

@@ -23,6 +23,7 @@ CORE_VERBS = {
     "subscribe": ("edge.cli.subscribe_cmd", "ground station: receive what an edge publishes over zenoh"),
     "probe": ("edge.cli.probe_cmd", "list connected cameras, library versions and what is missing"),
     "mavlink": ("edge.cli.mavlink_cmd", "MAVLink tools: monitor the hints a sink sends"),
+    "doctor": ("edge.cli.doctor_cmd", "check a deployed box: libraries, cameras, model bundle, zenoh, MAVLink"),
 }
 # Core verbs that other issues add live in edge too; listed here as they land.
 EXTRA_CORE = {}
