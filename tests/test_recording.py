@@ -194,3 +194,15 @@ def test_tum_bad_list_line(tmp_path):
     (tmp_path / "depth.txt").write_text("1.0 d.png\n")
     with pytest.raises(RecordingError, match=r"rgb.txt:1: expected 'timestamp filename'"):
         TumReader(tmp_path)
+
+
+def test_append_after_restart_does_not_overwrite(tmp_path, frame_factory):
+    """A service restarted mid-flight continues its recording; its source counts seq from 0 again."""
+    write_rec(tmp_path / "r", [frame_factory(0), frame_factory(1)])
+    with RecordingWriter(tmp_path / "r", frame_factory(0).intrinsics, mode="append") as w:
+        w.write(frame_factory(0, seed=99))
+    r = RecordingReader(tmp_path / "r")
+    assert [e["seq"] for e in r.entries] == [0, 1, 0] and [e["rgb"] for e in r.entries][-1] == "rgb/000002.png"
+    frames = list(r)
+    assert np.array_equal(frames[0].frame.rgb, frame_factory(0).rgb)
+    assert np.array_equal(frames[2].frame.rgb, frame_factory(0, seed=99).rgb)

@@ -104,6 +104,9 @@ class RecordingWriter:
             _atomic_write(meta_path, (json.dumps(self.meta, indent=2) + "\n").encode(), fsync=True)
         if mode == "append":
             _cut_torn_tail(index)
+        # Files are numbered by position in the recording, not by the frame's seq: a source
+        # restarted after a crash counts seq from 0 again, and must not overwrite frames.
+        self._next = index.read_bytes().count(b"\n") if index.exists() else 0
         self._index = open(index, "ab")
 
     def write(self, frame: Frame, *, pred: np.ndarray | None = None, extra: dict[str, Any] | None = None) -> dict:
@@ -113,7 +116,7 @@ class RecordingWriter:
                 f"{self.path}: frame {frame.seq} is {frame.shape[1]}x{frame.shape[0]}, recording is "
                 f"{self.intrinsics.width}x{self.intrinsics.height}"
             )
-        name = frame_name(frame.seq)
+        name = frame_name(self._next)
         entry: dict[str, Any] = {
             "seq": frame.seq,
             "t_capture_ns": frame.t_capture_ns,
@@ -142,6 +145,7 @@ class RecordingWriter:
         if self.fsync:
             os.fsync(self._index.fileno())
         self.frames_written += 1
+        self._next += 1
         return entry
 
     def flush(self) -> None:
