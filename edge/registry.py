@@ -22,6 +22,7 @@ KINDS: dict[str, str] = {
     "null": "edge.stages.null:NullSink",
     "zenoh": "edge.zenoh.publisher:ZenohPublisherSink",
     "mavlink": "edge.stages.mavlink_sink:MavlinkSink",
+    "overlay": "edge.stages.overlay:OverlaySink",
 }
 
 
