@@ -47,7 +47,7 @@ class Progress:
 
     def update(self, k: int = 1) -> None:
         self.n += k
-        self._draw(force=self.n >= self.total)
+        self._draw()
 
     def close(self) -> None:
         if self.enabled:

@@ -80,9 +80,8 @@ def format_stats(s: dict) -> str:
     rows.append(f"{'all':22s}" + "".join(f"{s['class_percent'][n]:8.2f}" for n in names))
     rows.append(f"{'paper Table I':22s}" + "".join(f"{s['paper_table_i'][n]:8.2f}" for n in names))
     rows.append(f"{'ratio to paper':22s}" + "".join(f"{s['ratio_to_paper'][n]:8.2f}" for n in names))
-    rows += ["", "per species (trees, frames, share of frames)"]
+    rows += ["", "per species", f"{'':22s}" + "".join(f"{n:>8s}" for n in names) + "   trees  frames  share"]
     for sp, d in s["species"].items():
-        label = f"{sp} ({d['trees']}, {d['frames']}, {d['frame_share_percent']:.1f}%)"
-        rows.append(f"{label[:22]:22s}" + "".join(f"{d['class_percent'][n]:8.2f}" for n in names) +
-                    ("" if len(label) <= 22 else f"  {label}"))
+        rows.append(f"{sp[:22]:22s}" + "".join(f"{d['class_percent'][n]:8.2f}" for n in names) +
+                    f"  {d['trees']:6d}  {d['frames']:6d}  {d['frame_share_percent']:4.1f}%")
     return "\n".join(rows)
