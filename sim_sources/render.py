@@ -38,8 +38,10 @@ def create_context(require: str | None = None):
         import moderngl
     except ImportError as exc:
         raise RendererUnavailable(f"moderngl is not installed ({exc}); pip install 'arborseg[sim]'") from None
+    # ARBORSEG_LIBEGL picks a libEGL (a vendor's, or a wrong one to see the error path)
+    kwargs = {"libegl": os.environ["ARBORSEG_LIBEGL"]} if os.environ.get("ARBORSEG_LIBEGL") else {}
     try:
-        ctx = moderngl.create_standalone_context(backend="egl", require=330)
+        ctx = moderngl.create_standalone_context(backend="egl", require=330, **kwargs)
     except Exception as exc:  # noqa: BLE001 - glcontext raises plain Exceptions for a missing libEGL
         raise RendererUnavailable(
             f"no headless OpenGL context via EGL ({exc}). Install the EGL/Mesa packages: "

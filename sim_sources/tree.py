@@ -103,7 +103,8 @@ class Tree:
     stats: dict = field(default_factory=dict)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        pts = np.concatenate([s.points for s in self.stems] + [self.leaves.base])
+        lv = self.leaves
+        pts = np.concatenate([s.points for s in self.stems] + [lv.base, lv.base + lv.along * lv.length[:, None]])
         return pts.min(axis=0), pts.max(axis=0)
 
 
@@ -361,8 +362,7 @@ def generate(sp: Species, seed: int) -> Tree:
     parts = list(zip(*g.leaf_parts)) if g.leaf_parts else [np.zeros((0, 3))] * 3 + [np.zeros(0)] * 3
     base = np.concatenate(parts[0]) if g.leaf_parts else np.zeros((0, 3))
     along = np.concatenate(parts[1]) if g.leaf_parts else np.zeros((0, 3))
-    if base.size:
-        top = max(top, float((base + along * np.concatenate(parts[3])[:, None]).max(axis=0)[2]))
+    # scale the stems to the drawn height; leaves keep their metric size
     k = height / max(top, 1e-6)
     stems = []
     for s in g.stems:
@@ -392,6 +392,8 @@ def generate(sp: Species, seed: int) -> Tree:
     keep = leaves.base[:, 2] > GROUND_CLEARANCE
     if not keep.all():
         leaves = Leaves(*(a[keep] for a in (leaves.base, leaves.along, leaves.across, leaves.length, leaves.width, leaves.tint)))
+    tips = leaves.base + leaves.along * leaves.length[:, None]
+    height = max(max(float(s.points[:, 2].max()) for s in stems), float(tips[:, 2].max()) if tips.size else 0.0)
     per_level = [sum(1 for s in g.stems if s.level == L) for L in range(sp.levels)]
     return Tree(species=sp.name, seed=seed, height=height, stems=g.stems, leaves=leaves, bark_color=bark,
                 leaf_color=leaf, leaf_shape=LEAF_SHAPES.index(sp.leaf_shape),

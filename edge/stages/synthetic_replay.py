@@ -1,0 +1,83 @@
+"""Source 'synthetic': replays a generated (sim) recording with its ground truth, adding Kinect v2
+noise on the fly.
+
+Recordings from ``arborseg sim generate`` store clean depth; this source hands the graph what a
+Kinect v2 would have measured (edge.depth.kinect_noise) and keeps the exact labels as
+``gt_labels``, so a graph with a segmentation stage can report live accuracy. The noise of frame
+k depends only on (noise_seed, k), so a replay is the same every run, whatever the threading.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..depth.kinect_noise import KinectNoiseConfig, kinect_noise
+from ..frame import Frame
+from ..stage import StageContext
+from .recorded import RecordedConfig, RecordedSource
+
+
+@dataclass
+class SyntheticConfig:
+    #: a recording written by `arborseg sim generate` (one tree)
+    path: str = ""
+    #: fast = as fast as the graph takes frames; realtime = paced by the recorded timestamps (30 Hz)
+    rate: str = "fast"
+    speed: float = 1.0
+    loop: bool = False
+    skip_bad: bool = False
+    #: add the Kinect v2 noise model; false replays the clean depth
+    noise: bool = True
+    noise_seed: int = 0
+    axial: bool = True
+    lateral: bool = True
+    edges: bool = True
+    grazing: bool = True
+    range_limits: bool = True
+    max_range_m: float = 4.5
+    min_range_m: float = 0.5
+
+    def noise_config(self) -> KinectNoiseConfig:
+        return KinectNoiseConfig(axial=self.axial, lateral=self.lateral, edges=self.edges, grazing=self.grazing,
+                                 range_limits=self.range_limits, max_range_m=self.max_range_m,
+                                 min_range_m=self.min_range_m)
+
+    def validate(self) -> None:
+        RecordedConfig(path=self.path, rate=self.rate, speed=self.speed).validate()
+        self.noise_config().validate()
+
+
+class SyntheticReplaySource:
+    ROLE = "source"
+    Config = SyntheticConfig
+    live = False
+
+    def __init__(self, config: SyntheticConfig) -> None:
+        self.cfg = config
+        self.inner = RecordedSource(RecordedConfig(path=config.path, format="arborseg", rate=config.rate,
+                                                   speed=config.speed, loop=config.loop, skip_bad=config.skip_bad))
+        self.noise_cfg = config.noise_config()
+
+    def open(self, ctx: StageContext) -> None:
+        self.inner.open(ctx)
+        self.ctx = ctx
+        if "species" not in self.inner.reader.meta:
+            ctx.log.warning("%s: not a sim recording (no 'species' in meta.json); replaying it anyway", self.cfg.path)
+
+    def read(self) -> Frame | None:
+        f = self.inner.read()
+        if f is None:
+            return None
+        if f.gt_labels is None:
+            self.ctx.count("frames_without_labels", 1)
+        if not self.cfg.noise:
+            return f
+        rng = np.random.default_rng([self.cfg.noise_seed, f.seq])
+        noisy = kinect_noise(f.depth, f.intrinsics, rng, config=self.noise_cfg)
+        return Frame.create(seq=f.seq, source_id=f.source_id, intrinsics=f.intrinsics, rgb=f.rgb, depth=noisy,
+                            t_capture_ns=f.t_capture_ns, t_wall_ns=f.t_wall_ns, gravity=f.gravity,
+                            camera_height=f.camera_height, pose=f.pose, gt_labels=f.gt_labels)
+
+    def close(self) -> None:
+        self.inner.close()
