@@ -1,0 +1,148 @@
+"""`arborseg sim generate|stats|bench`: determinism, resumability, errors (real CLI, real renderer)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import PY, ROOT, arborseg
+from tests.sim_helpers import require_egl
+
+GEN = ["sim", "generate", "--species", "quaking_aspen,sassafras", "--instances", "1", "--size", "64x53", "--quiet"]
+
+
+def tree_files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != ".lock"}
+
+
+@pytest.fixture(scope="module")
+def egl():
+    require_egl()
+
+
+def test_same_seed_same_bytes_whatever_the_workers(egl, tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    arborseg(*GEN, "--frames", "4", "--out", a, "--workers", "2", check=True, timeout=300)
+    arborseg(*GEN, "--frames", "4", "--out", b, "--workers", "1", check=True, timeout=300)
+    arborseg(*GEN, "--frames", "4", "--out", c, "--workers", "2", "--seed", "1", check=True, timeout=300)
+    fa, fb, fc = tree_files(a), tree_files(b), tree_files(c)
+    assert len([k for k in fa if k.endswith(".png")]) == 2 * 4 * 3  # rgb, depth, labels per frame
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        assert fa[k] == fb[k], f"{k} differs between two runs with the same seed"
+    assert fa["quaking_aspen_00/rgb/000002.png"] != fc["quaking_aspen_00/rgb/000002.png"]
+    meta = json.loads(fa["quaking_aspen_00/meta.json"])
+    assert meta["species"] == "quaking_aspen" and meta["instance"] == 0 and meta["seed"] == 0
+    assert {"sun_elevation_deg", "sun_azimuth_deg"} <= set(meta["sun"]) and "axial" in meta["noise_defaults"]
+    assert meta["intrinsics"]["width"] == 64 and meta["intrinsics"]["fx"] == pytest.approx(365.5 / 8)
+
+
+def test_recording_carries_ground_truth_and_geometry(egl, tmp_path):
+    import numpy as np
+
+    from edge.recording import RecordingReader
+
+    arborseg(*GEN, "--frames", "3", "--out", tmp_path, "--workers", "1", check=True, timeout=300)
+    r = RecordingReader(tmp_path / "sassafras_00")
+    assert len(r) == 3
+    for rec in r:
+        f = rec.frame
+        assert f.gt_labels is not None and set(np.unique(f.gt_labels)) <= {0, 1, 2, 3, 4, 5}
+        np.testing.assert_allclose(f.gravity, [0, 1, 0], atol=1e-9)
+        assert f.camera_height == pytest.approx(f.pose[2, 3])
+        # sky has no depth; everything else does (within the 65 m of the 16-bit format)
+        sky = f.gt_labels == 1
+        assert np.isnan(f.depth[sky]).all()
+        assert np.isfinite(f.depth[(f.gt_labels >= 2)]).all()
+        assert 1.0 <= rec.entry["distance_m"] <= 8.0
+
+
+def _count_frames(root: Path) -> int:
+    return sum(len(p.read_bytes().splitlines()) for p in root.glob("*/frames.jsonl"))
+
+
+def test_kill_mid_run_then_rerun_gives_the_complete_set(egl, tmp_path):
+    frames = 30
+    killed = tmp_path / "killed"
+    cmd = [PY, "-m", "edge.cli.main", *GEN, "--frames", str(frames), "--out", str(killed), "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        while _count_frames(killed) < 8 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)  # the whole run: main process and workers
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    partial = _count_frames(killed)
+    assert 8 <= partial < 2 * frames
+    p = arborseg(*GEN, "--frames", str(frames), "--out", killed, "--workers", "2", check=True, timeout=300)
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["frames_skipped"] >= 8 and summary["frames_rendered"] == 2 * frames - summary["frames_skipped"]
+    for tree in ("quaking_aspen_00", "sassafras_00"):
+        seqs = [json.loads(l)["seq"] for l in (killed / tree / "frames.jsonl").read_text().splitlines()]
+        assert seqs == list(range(frames)), f"{tree}: frames missing or duplicated"
+        assert len(list((killed / tree / "rgb").glob("*.png"))) == frames
+        assert not list((killed / tree).rglob("*.tmp"))
+    # and it is the same data a run that was never interrupted writes
+    clean = tmp_path / "clean"
+    arborseg(*GEN, "--frames", str(frames), "--out", clean, "--workers", "2", check=True, timeout=300)
+    fk, fc = tree_files(killed), tree_files(clean)
+    assert fk.keys() == fc.keys()
+    assert all(fk[k] == fc[k] for k in fk)
+    # a third run has nothing left to do
+    p = arborseg(*GEN, "--frames", str(frames), "--out", killed, "--workers", "2", check=True, timeout=300)
+    assert json.loads(p.stdout.strip().splitlines()[-1])["frames_rendered"] == 0
+
+
+def test_stats_reports_class_shares_and_species_split(egl, tmp_path):
+    arborseg(*GEN, "--frames", "3", "--out", tmp_path, "--workers", "2", check=True, timeout=300)
+    p = arborseg("sim", "stats", tmp_path, "--json", check=True)
+    s = json.loads(p.stdout)
+    assert s["recordings"] == 2 and s["frames"] == 6
+    assert sum(s["class_percent"].values()) == pytest.approx(100, abs=0.01)
+    assert set(s["species"]) == {"quaking_aspen", "sassafras"}
+    assert s["species"]["sassafras"]["frame_share_percent"] == pytest.approx(50)
+    assert s["paper_table_i"]["leaf"] == 22.6
+    text = arborseg("sim", "stats", tmp_path, check=True).stdout
+    assert "paper Table I" in text and "sassafras" in text
+
+
+def test_unknown_species_lists_available_in_the_cli(tmp_path):
+    p = arborseg("sim", "generate", "--species", "baobab", "--out", tmp_path)
+    assert p.returncode == 2
+    assert "unknown species 'baobab'" in p.stderr and "weeping_willow" in p.stderr and "quaking_aspen" in p.stderr
+
+
+def test_bad_species_file_names_key_in_the_cli(tmp_path):
+    from sim_sources import species as species_mod
+
+    bad = tmp_path / "odd.toml"
+    bad.write_text((species_mod._bundled_dir() / "sassafras.toml").read_text().replace("leaf_scale = 0.25", "leaf_scale = -1.0"))
+    p = arborseg("sim", "generate", "--species", bad, "--out", tmp_path / "o")
+    assert p.returncode == 2 and "odd.toml" in p.stderr and "'leaf_scale'" in p.stderr
+
+
+def test_bench_prints_one_json_object(egl):
+    p = arborseg("sim", "bench", "--json", "--frames", "3", "--size", "64x53", "--species", "quaking_aspen",
+                 check=True, timeout=300)
+    r = json.loads(p.stdout)
+    assert r["name"] == "sim" and r["n"] == 3 and r["size"] == "64x53"
+    assert r["median_ms"] > 0 and r["fps"] == pytest.approx(1000 / r["median_ms"])
+    assert r["median_ms"] >= r["render_median_ms"] and r["bytes_per_frame"] > 0
+
+
+def test_sim_help_does_not_import_gl():
+    code = ("import sys; from edge.cli.main import main\n"
+            "try:\n    main(['sim', 'generate', '--help'])\nexcept SystemExit:\n    pass\n"
+            "bad = [m for m in ('moderngl', 'glcontext', 'torch', 'sim_sources.render') if m in sys.modules]\n"
+            "print('LOADED', bad)")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert "LOADED []" in p.stdout, p.stdout + p.stderr
