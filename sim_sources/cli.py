@@ -45,6 +45,9 @@ def register(sub) -> None:
     g.add_argument("--workers", type=int, default=2, help="worker processes (default 2, one per core)")
     g.add_argument("--seed", type=int, default=0, help="dataset seed (same seed, same files)")
     g.add_argument("--png-level", type=int, default=1, help="PNG compression level 0-9 (default 1)")
+    g.add_argument("--turns", type=float, default=6.0, help="turns of the spiral around each tree (default 6)")
+    g.add_argument("--sweeps", type=float, default=3.0,
+                   help="times the distance sweeps 8 m -> 1 m -> 8 m along the spiral (default 3)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.set_defaults(func=cmd_generate)
 
@@ -120,11 +123,21 @@ def cmd_generate(args) -> int:
 
     specs = available() if args.species.strip() == "all" else [a.strip() for a in args.species.split(",") if a.strip()]
     # the default instance list covers the paper's 40 trees: drop the extra ones of the last species
-    jobs = plan_jobs(specs, instances, args.frames, intr.size, args.camera, args.out, args.seed)
+    from .camera import Spiral
+
+    spiral = Spiral(frames=args.frames, turns=args.turns, sweeps=args.sweeps)
+    try:
+        spiral.validate()
+    except ValueError as exc:
+        return _err(str(exc))
+    if not 0 <= args.png_level <= 9:
+        return _err(f"--png-level: expected 0..9, got {args.png_level}")
+    jobs = plan_jobs(specs, instances, args.frames, intr.size, args.camera, args.out, args.seed, spiral)
     if args.instances is None:
         jobs = jobs[:PAPER_TREES] if len(jobs) > PAPER_TREES else jobs
     settings = {"species": specs, "instances": instances, "frames": args.frames, "size": list(intr.size),
-                "camera": args.camera, "seed": args.seed, "png_level": args.png_level}
+                "camera": args.camera, "seed": args.seed, "png_level": args.png_level,
+                "turns": args.turns, "sweeps": args.sweeps}
     if args.png_level != 1:
         import dataclasses
 

@@ -75,6 +75,7 @@ class _TreeLock:
     """An exclusive lock on one tree's recording: two runs must never write the same one."""
 
     def __init__(self, path: Path) -> None:
+        self.path = path
         path.mkdir(parents=True, exist_ok=True)
         self.f = open(path / ".lock", "w")
         try:
@@ -84,6 +85,8 @@ class _TreeLock:
             raise RuntimeError(f"{path}: another process is writing this recording") from None
 
     def release(self) -> None:
+        # unlink while still holding the lock, so a finished recording carries no lock file
+        (self.path / ".lock").unlink(missing_ok=True)
         fcntl.flock(self.f, fcntl.LOCK_UN)
         self.f.close()
 
