@@ -59,9 +59,9 @@ def register(sub) -> None:
 
     b = s.add_parser("bench", help="time render + write per frame (one worker process)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
-    b.add_argument("--species", default="black_tupelo", help="species to time (default black_tupelo, the heaviest)")
+    b.add_argument("--species", default="all", help="species to time: 'all' (default) or a comma-separated list")
     b.add_argument("--size", type=_size, default=(512, 424), metavar="WxH")
-    b.add_argument("--frames", type=int, default=40, help="frames to time")
+    b.add_argument("--frames", type=int, default=10, help="frames to time per species (spread over the spiral)")
     b.set_defaults(func=cmd_bench)
 
     sp = s.add_parser("species", help="list the bundled species presets")
@@ -177,7 +177,11 @@ def cmd_bench(args) -> int:
         print(json.dumps(result))
     else:
         for k, v in result.items():
-            print(f"{k:>28}: {v:.3f}" if isinstance(v, float) else f"{k:>28}: {v}")
+            if isinstance(v, dict):
+                for sk, sv in v.items():
+                    print(f"{k + '.' + sk:>40}: {sv}")
+            else:
+                print(f"{k:>40}: {v:.3f}" if isinstance(v, float) else f"{k:>40}: {v}")
     return 0
 
 

@@ -106,15 +106,25 @@ def _subdivide(points, radii, frames, max_len: float):
     return np.array(out_p), np.array(out_r), np.array(out_f)
 
 
+def _decimate(points, radii, frames, max_seg: int):
+    """Keep at most ``max_seg`` segments of a polyline (first and last point stay)."""
+    n = frames.shape[0]
+    if n <= max_seg:
+        return points, radii, frames
+    keep = np.unique(np.rint(np.linspace(0, n, max_seg + 1)).astype(int))
+    return points[keep], radii[keep], frames[np.minimum(keep[:-1], n - 1)]
+
+
 def build_mesh(tree: Tree, sides: tuple[int, ...], flare: float = 0.0, lobes: int = 0, lobe_depth: float = 0.0,
-               trunk_length: float | None = None) -> Mesh:
+               trunk_length: float | None = None, max_segments: tuple[int, ...] = (64, 10, 4, 2)) -> Mesh:
     parts_p, parts_n, parts_uv, parts_l, parts_m, parts_i = [], [], [], [], [], []
     base = 0
     trunk_len = trunk_length or max((float(np.linalg.norm(np.diff(s.points, axis=0), axis=1).sum())
                                      for s in tree.stems if s.is_trunk), default=1.0)
     for stem in tree.stems:
         k = sides[min(stem.level, len(sides) - 1)]
-        pts, rad, frm = stem.points, stem.radii, stem.frames
+        pts, rad, frm = _decimate(stem.points, stem.radii, stem.frames,
+                                  max_segments[min(stem.level, len(max_segments) - 1)])
         radial = None
         if stem.is_trunk:
             pts, rad, frm = _subdivide(pts, rad, frm, max_len=0.15)
@@ -174,4 +184,4 @@ def build_mesh(tree: Tree, sides: tuple[int, ...], flare: float = 0.0, lobes: in
 def tree_mesh(tree: Tree, species) -> Mesh:
     """The mesh of a generated tree with its species' tube sides, flare and lobes."""
     return build_mesh(tree, species.sim.sides, flare=species.flare, lobes=species.lobes,
-                      lobe_depth=species.lobe_depth, trunk_length=tree.height)
+                      lobe_depth=species.lobe_depth, trunk_length=tree.height, max_segments=species.sim.max_segments)

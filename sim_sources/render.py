@@ -122,51 +122,50 @@ _VS = """
 #version 330
 uniform mat4 view;      // world -> camera
 uniform mat4 proj;      // camera -> clip
-uniform mat4 light_vp;  // world -> light clip (shadow map)
+uniform mat4 light_vp;  // world -> light clip (shadow map, orthographic: w = 1)
+uniform vec3 sun_dir; uniform float sun_intensity; uniform vec3 cam_pos;
 in vec3 in_pos; in vec3 in_normal; in vec2 in_uv; in vec3 in_color; in uint in_label; in uint in_material;
-out vec3 v_world; out vec3 v_normal; out vec2 v_uv; out vec3 v_color; out float v_z; out vec4 v_light;
+out vec2 v_uv; out vec3 v_color; out float v_sun; out float v_z; out vec3 v_light;
 flat out uint v_label; flat out uint v_material;
 void main() {
     vec4 pc = view * vec4(in_pos, 1.0);
     v_z = pc.z;
-    v_world = in_pos; v_normal = in_normal; v_uv = in_uv; v_color = in_color;
+    vec3 n = in_normal;
+    if (in_material >= 1u && dot(n, cam_pos - in_pos) < 0.0) n = -n;   // two-sided leaf blade
+    // lighting per vertex (Gouraud): the rasteriser is CPU-bound on fragments
+    v_sun = sun_intensity * max(dot(n, sun_dir), 0.0);
+    v_uv = in_uv; v_color = in_color;
     v_label = in_label; v_material = in_material;
-    v_light = light_vp * vec4(in_pos, 1.0);
+    v_light = (light_vp * vec4(in_pos, 1.0)).xyz * 0.5 + 0.5;
     gl_Position = proj * pc;
 }
 """
 
 _FS = """
 #version 330
-uniform vec3 sun_dir; uniform float sun_intensity; uniform float ambient; uniform vec3 cam_pos;
+uniform float ambient;
 uniform sampler2DShadow shadow_map; uniform float shadow_bias; uniform vec3 ground_color; uniform float bark_scale;
 uniform sampler2D ground_tex; uniform sampler2D bark_tex;
-in vec3 v_world; in vec3 v_normal; in vec2 v_uv; in vec3 v_color; in float v_z; in vec4 v_light;
+in vec2 v_uv; in vec3 v_color; in float v_sun; in float v_z; in vec3 v_light;
 flat in uint v_label; flat in uint v_material;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out float f_z;
 layout(location = 2) out uint f_label;
 """ + _LEAF_GLSL + """
-float lit(vec3 n) {
-    vec3 p = v_light.xyz / v_light.w * 0.5 + 0.5;
-    float shade = 1.0;
-    if (p.x > 0.0 && p.x < 1.0 && p.y > 0.0 && p.y < 1.0)
-        shade = texture(shadow_map, vec3(p.xy, p.z - shadow_bias));  // hardware 2x2 compare
-    return ambient + sun_intensity * max(dot(n, sun_dir), 0.0) * shade;
-}
 void main() {
     vec3 albedo = v_color;
-    vec3 n = normalize(v_normal);
     if (v_material >= 1u) {
         if (!leaf_inside(v_uv, v_material - 1u)) discard;
-        if (dot(n, cam_pos - v_world) < 0.0) n = -n;   // two-sided blade
         albedo *= 1.0 - 0.25 * step(abs(v_uv.x - 0.5), 0.03);  // midrib
     } else if (v_label == 0u) {
-        albedo = texture(ground_tex, v_world.xy * 0.125).rgb * ground_color * 3.0;
+        albedo = texture(ground_tex, v_uv * 0.125).rgb * ground_color * 3.0;  // ground uv = world xy
     } else {
         albedo *= texture(bark_tex, vec2(v_uv.x, v_uv.y * bark_scale)).r * 1.4;
     }
-    vec3 c = albedo * lit(n);
+    float shade = 1.0;
+    if (v_sun > 0.0 && all(greaterThan(v_light.xy, vec2(0.0))) && all(lessThan(v_light.xy, vec2(1.0))))
+        shade = texture(shadow_map, vec3(v_light.xy, v_light.z - shadow_bias));  // hardware 2x2 compare
+    vec3 c = albedo * (ambient + v_sun * shade);
     f_color = vec4(pow(clamp(c, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
     f_z = v_z;
     f_label = v_label;
@@ -176,7 +175,7 @@ void main() {
 _SKY_VS = """
 #version 330
 in vec2 in_xy;
-void main() { gl_Position = vec4(in_xy, 1.0, 1.0); }
+void main() { gl_Position = vec4(in_xy, 0.999999, 1.0); }  // just before the cleared depth: only empty pixels
 """
 
 _SKY_FS = """
@@ -486,20 +485,21 @@ class Renderer:
         view = np.linalg.inv(pose)
         self.fbo.use()
         self.fbo.clear(depth=1.0)
-        ctx.disable(ctx.DEPTH_TEST)
-        self.sky_prog["cam_rot"].write(np.ascontiguousarray(pose[:3, :3].T, np.float32).tobytes())
-        self.sky_vao.render()
         ctx.enable(ctx.DEPTH_TEST)
         self.prog["view"].write(_gl(view))
         self.prog["cam_pos"].value = tuple(float(x) for x in pose[:3, 3])
         self.shadow_tex.use(0)
         self.ground_tex.use(1)
         self.bark_tex.use(2)
+        # near to far (tree cells, then the ground behind them, then the sky in what is left), so the
+        # depth test rejects hidden fragments before they are shaded: llvmpipe is fragment-bound here
         g = self.n_ground_tris
-        vao.render(vertices=3 * g, first=0)
         if self.chunks is not None:
             for first, count in self._ranges(pose):
                 vao.render(vertices=3 * count, first=3 * (g + first))
+        vao.render(vertices=3 * g, first=0)
+        self.sky_prog["cam_rot"].write(np.ascontiguousarray(pose[:3, :3].T, np.float32).tobytes())
+        self.sky_vao.render()
         W, H = self.intr.width, self.intr.height
         rgb = np.frombuffer(self.fbo.read(components=3, attachment=0, alignment=1), np.uint8).reshape(H, W, 3)
         z = np.frombuffer(self.fbo.read(components=1, attachment=1, dtype="f4", alignment=1), np.float32).reshape(H, W)

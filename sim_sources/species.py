@@ -40,6 +40,8 @@ class SimParams:
     color_jitter: float = 0.12
     #: tube sides per stem level (trunk first)
     sides: tuple[int, ...] = (12, 6, 4, 3)
+    #: most tube segments drawn per stem level (thin stems need fewer rings; the renderer is vertex-bound)
+    max_segments: tuple[int, ...] = (64, 10, 4, 2)
     #: stems thinner than this radius (m) are drawn at least this thick (sub-pixel twigs vanish otherwise)
     min_radius: float = 0.002
     #: radius multiplier per stem level (thin far twigs of a scaled-down tree would vanish)

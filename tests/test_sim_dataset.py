@@ -137,6 +137,7 @@ def test_bench_prints_one_json_object(egl):
     assert r["name"] == "sim" and r["n"] == 3 and r["size"] == "64x53"
     assert r["median_ms"] > 0 and r["fps"] == pytest.approx(1000 / r["median_ms"])
     assert r["median_ms"] >= r["render_median_ms"] and r["bytes_per_frame"] > 0
+    assert set(r["per_species"]) == {"quaking_aspen"} and r["per_species"]["quaking_aspen"]["triangles"] > 1000
 
 
 def test_sim_help_does_not_import_gl():
