@@ -11,9 +11,18 @@ KINDS: dict[str, str] = {
     "recorded": "edge.stages.recorded:RecordedSource",
     "scene": "edge.stages.scene:AnalyticSceneSource",
     "synthetic": "edge.stages.synthetic_replay:SyntheticReplaySource",
+    "oakd": "edge.stages.oakd:OakdSource",
+    "kinect2": "edge.stages.kinect2:Kinect2Source",
+    "flaky_scene": "edge.stages.flaky_scene:FlakySceneSource",
+    # stages
+    "infer": "edge.stages.infer:InferenceStage",
+    "cleanup": "edge.stages.cleanup:CleanupStage",
+    "hha": "edge.stages.hha:HhaStage",
     # sinks
     "recorder": "edge.stages.recorder:RecorderSink",
     "null": "edge.stages.null:NullSink",
+    "zenoh": "edge.zenoh.publisher:ZenohPublisherSink",
+    "mavlink": "edge.stages.mavlink_sink:MavlinkSink",
 }
 
 

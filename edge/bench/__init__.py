@@ -12,6 +12,11 @@ import numpy as np
 
 BENCHES: dict[str, tuple[str, str]] = {
     "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
+    "hha": ("edge.bench.hha", "HHA encoding (gupta with gravity estimation, normalized with gravity given) vs a straightforward baseline"),
+    "cleanup": ("edge.bench.cleanup", "depth cleanup (range, flying pixels, median, hole fill) vs a straightforward baseline"),
+    "zenoh": ("edge.bench.zenoh", "labels published at 30 Hz over zenoh, received in another process: latency"),
+    "cameras": ("edge.bench.cameras", "camera sources' host-side conversion (oakd, kinect2) and the fast OAK probe"),
+    "mavlink": ("edge.bench.mavlink", "hint rates and hint age at send: scene at 30 fps -> mavlink sink -> monitor"),
 }
 
 

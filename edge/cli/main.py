@@ -19,6 +19,11 @@ CORE_VERBS = {
     "validate": ("edge.cli.validate_cmd", "check a config file without running it"),
     "bench": ("edge.cli.bench_cmd", "benchmarks: print timing figures (--json for one JSON object)"),
     "demo": ("edge.cli.demo_cmd", "replay the bundled recording through the default graph"),
+    "hha": ("edge.cli.hha_cmd", "encode depth PNGs as HHA / HA images (single frame or batch)"),
+    "subscribe": ("edge.cli.subscribe_cmd", "ground station: receive what an edge publishes over zenoh"),
+    "probe": ("edge.cli.probe_cmd", "list connected cameras, library versions and what is missing"),
+    "mavlink": ("edge.cli.mavlink_cmd", "MAVLink tools: monitor the hints a sink sends"),
+    "doctor": ("edge.cli.doctor_cmd", "check a deployed box: libraries, cameras, model bundle, zenoh, MAVLink"),
 }
 # Core verbs that other issues add live in edge too; listed here as they land.
 EXTRA_CORE = {}
