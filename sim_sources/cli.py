@@ -147,6 +147,8 @@ def cmd_generate(args) -> int:
         summary = generate(jobs, workers=args.workers, show_progress=not args.quiet)
     except RendererUnavailable as exc:
         return _err(str(exc))
+    except (RuntimeError, ValueError, OSError) as exc:  # a locked tree, a dead worker, a bad recording
+        return _err(f"{type(exc).__name__}: {exc}")
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to continue", file=sys.stderr)
         return 130
