@@ -22,9 +22,21 @@ CAMERAS: dict[str, Intrinsics] = {
 
 
 def camera_intrinsics(name: str = "kinect_v2", size: tuple[int, int] | None = None) -> Intrinsics:
-    """A named camera, optionally resampled to ``size`` = (width, height) with the same field of view."""
+    """A named camera, optionally resampled to ``size`` = (width, height) with the same field of view.
+
+    ``name`` may also be ``"fx,fy,cx,cy"`` (0-based pixel centres) for any pinhole; ``size`` is then the
+    image size those intrinsics belong to (required).
+    """
+    if "," in name:
+        try:
+            fx, fy, cx, cy = (float(v) for v in name.split(","))
+        except ValueError:
+            raise ValueError(f"camera: expected a preset ({', '.join(CAMERAS)}) or fx,fy,cx,cy, got {name!r}") from None
+        if size is None:
+            raise ValueError("camera: custom intrinsics fx,fy,cx,cy need --size WxH (the size they belong to)")
+        return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=int(size[0]), height=int(size[1]))
     if name not in CAMERAS:
-        raise ValueError(f"camera: unknown {name!r}; available: {', '.join(CAMERAS)}")
+        raise ValueError(f"camera: unknown {name!r}; available: {', '.join(CAMERAS)} (or fx,fy,cx,cy)")
     intr = CAMERAS[name]
     if size is not None and tuple(size) != intr.size:
         intr = intr.scaled(*size)

@@ -40,7 +40,9 @@ def register(sub) -> None:
                         f"Default: the paper's {PAPER_TREES} trees spread over the species")
     g.add_argument("--frames", type=int, default=PAPER_FRAMES, help=f"frames per tree (default {PAPER_FRAMES})")
     g.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size (default: the camera's own, 512x424)")
-    g.add_argument("--camera", default="kinect_v2", help="camera intrinsics preset: kinect_v2 | oakd")
+    g.add_argument("--camera", default="kinect_v2",
+                   help="camera intrinsics: a preset (kinect_v2, oakd; resampled to --size) or FX,FY,CX,CY "
+                        "(0-based, for the --size image)")
     g.add_argument("--out", required=True, help="output directory")
     g.add_argument("--workers", type=int, default=2, help="worker processes (default 2, one per core)")
     g.add_argument("--seed", type=int, default=0, help="dataset seed (same seed, same files)")

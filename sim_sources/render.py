@@ -507,8 +507,3 @@ class Renderer:
         depth = z.copy()
         depth[lab == SKY] = np.nan
         return rgb.copy(), depth, lab.copy()
-
-
-def set_thread_env() -> None:
-    """One llvmpipe thread per worker process: the geometry stage is single-threaded anyway."""
-    os.environ.setdefault("LP_NUM_THREADS", "1")

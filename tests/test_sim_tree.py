@@ -143,6 +143,10 @@ def test_camera_presets_and_scaling():
     assert "oakd" in CAMERAS
     with pytest.raises(ValueError, match="kinect_v2"):
         camera_intrinsics("webcam")
+    custom = camera_intrinsics("400,401,159.5,119.5", (320, 240))
+    assert (custom.fx, custom.fy, custom.cx, custom.width, custom.height) == (400, 401, 159.5, 320, 240)
+    with pytest.raises(ValueError, match="--size"):
+        camera_intrinsics("400,401,159.5,119.5")
 
 
 def test_spiral_geometry():
