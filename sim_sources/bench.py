@@ -85,3 +85,17 @@ class _Fixed:
 
     def render(self, pose):
         return self.out
+
+
+# The edge bench protocol (add_arguments(p), run(args) -> dict), so `arborseg bench sim` can call this module
+# the same way as edge's own benches once it is wired to the sim plug-in.
+def add_arguments(p) -> None:
+    from .cli import _size
+
+    p.add_argument("--species", default="all", help="'all' (default) or a comma-separated list")
+    p.add_argument("--size", type=_size, default=(512, 424), metavar="WxH")
+    p.add_argument("--frames", type=int, default=10, help="frames per species")
+
+
+def run(args) -> dict:
+    return run_bench(args.species, args.size, args.frames)
