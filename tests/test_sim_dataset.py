@@ -147,3 +147,15 @@ def test_sim_help_does_not_import_gl():
             "print('LOADED', bad)")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert "LOADED []" in p.stdout, p.stdout + p.stderr
+
+
+def test_bench_module_speaks_the_edge_bench_protocol(egl):
+    import argparse
+
+    from sim_sources import bench
+
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    r = bench.run(p.parse_args(["--frames", "2", "--size", "64x53", "--species", "sassafras"]))
+    assert r["name"] == "sim" and r["n"] == 2 and set(r["per_species"]) == {"sassafras"}
+    assert {"median_ms", "p99_ms", "fps"} <= set(r)
