@@ -1,1 +1,1 @@
-"""Synthetic data: procedural broadleaf trees rendered as RGB-D with labels."""
+"""Synthetic training data: procedural broadleaf trees rendered as RGB-D with labels (docs/sim.md)."""
