@@ -10,6 +10,7 @@ KINDS: dict[str, str] = {
     # sources
     "recorded": "edge.stages.recorded:RecordedSource",
     "scene": "edge.stages.scene:AnalyticSceneSource",
+    "synthetic": "edge.stages.synthetic_replay:SyntheticReplaySource",
     "oakd": "edge.stages.oakd:OakdSource",
     "kinect2": "edge.stages.kinect2:Kinect2Source",
     "flaky_scene": "edge.stages.flaky_scene:FlakySceneSource",
