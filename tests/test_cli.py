@@ -109,3 +109,10 @@ def test_bench_pipeline_json():
     for k in ("name", "median_ms", "p99_ms", "fps"):
         assert k in r
     assert r["name"] == "pipeline" and r["frames"] == 40 and r["runner_overhead_threaded_median_ms"] >= 0
+
+
+def test_plugin_benches_are_listed_under_bench():
+    p = arborseg("bench", "--help")
+    assert p.returncode == 0 and "sim" in p.stdout and "pipeline" in p.stdout
+    p = arborseg("bench", "sim", "--help")
+    assert p.returncode == 0 and "--species" in p.stdout
