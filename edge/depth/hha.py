@@ -95,6 +95,11 @@ class HhaResult:
 
 def check_depth_input(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -> np.ndarray:
     """Type, shape and unit checks; returns float64 metres with invalid as NaN."""
+    return _checked_depth(depth_m, intrinsics, where).astype(np.float64, copy=False)
+
+
+def _checked_depth(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -> np.ndarray:
+    """Type, shape and unit checks; returns the array itself (float32 or float64)."""
     if not isinstance(depth_m, np.ndarray) or depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
         desc = f"{depth_m.dtype} array of shape {depth_m.shape}" if isinstance(depth_m, np.ndarray) else type(depth_m).__name__
         hint = " (integer sensor units? divide by the depth scale first)" if isinstance(depth_m, np.ndarray) and depth_m.dtype.kind in "ui" else ""
@@ -102,15 +107,14 @@ def check_depth_input(depth_m: Any, intrinsics: Intrinsics, where: str = "depth"
     if depth_m.shape != intrinsics.shape:
         raise FrameError(f"{where}: expected {intrinsics.height}x{intrinsics.width} (HxW) to match the intrinsics, "
                          f"got {depth_m.shape[0]}x{depth_m.shape[1]}")
-    d = depth_m.astype(np.float64, copy=False)
-    sample = d[::7, ::7]
+    sample = depth_m[::7, ::7]
     sample = sample[np.isfinite(sample) & (sample > 0)]
     if sample.size:
         med = float(np.median(sample))
         if med > PLAUSIBLE_MEDIAN_M:
             raise FrameError(f"{where}: implausible units: median valid depth is {med:.0f} 'metres'; "
                              f"this looks like millimetres (divide by 1000) or another unit")
-    return d
+    return depth_m
 
 
 def _normals_input(depth_m: np.ndarray, missing: np.ndarray | None):
@@ -259,16 +263,24 @@ def encode_normalized(geo: HhaGeometry, ranges: HhaRanges, channels: str = "hha"
 def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
                 camera_height: float | None = None, ranges: HhaRanges | None = None,
                 missing: np.ndarray | None = None,
-                min_gravity_normals: int = MIN_GRAVITY_NORMALS) -> HhaResult:
+                min_gravity_normals: int = MIN_GRAVITY_NORMALS, exact: bool = False) -> HhaResult:
     """:func:`hha` with what a stage needs to know: the gravity used, whether it was estimated,
     whether the frame had no valid depth at all. Raises GravityEstimateError when gravity
-    is not given and cannot be estimated."""
+    is not given and cannot be estimated.
+
+    ``normalized`` and ``ha`` take the float32 path (:mod:`edge.depth.hha_float32`) unless
+    ``exact``; ``gupta`` is always the exact, reference-compatible float64 path."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
     if ranges is not None and not isinstance(ranges, HhaRanges):
         ranges = HhaRanges.from_dict(ranges)
-    d = check_depth_input(depth_m, intrinsics)
+    d = _checked_depth(depth_m, intrinsics)
     channels = 2 if encoding == "ha" else 3
+    if encoding != "gupta" and not exact:
+        return _compute_float32(d, intrinsics, encoding, _check_gravity(gravity), camera_height,
+                                ranges or HhaRanges(), _check_missing(missing, intrinsics.shape),
+                                min_gravity_normals)
+    d = d.astype(np.float64, copy=False)
     if not np.any(np.isfinite(d) & (d > 0)):
         return HhaResult(np.zeros(intrinsics.shape + (channels,), np.uint8), _check_gravity(gravity),
                          all_invalid=True, notes=["no valid depth"])
@@ -283,13 +295,44 @@ def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = 
 
 def hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
         camera_height: float | None = None, ranges: HhaRanges | None = None,
-        missing: np.ndarray | None = None) -> np.ndarray:
+        missing: np.ndarray | None = None, exact: bool = False) -> np.ndarray:
     """HHA (HxWx3 uint8; HxWx2 for ``ha``) of depth in metres (float32/float64, NaN invalid).
 
     gravity: unit vector in the camera frame pointing down (estimated when None);
     camera_height: metres above the ground (height = camera_height + height relative to
     the camera, instead of the reference's lowest-point rule); missing: bool mask of
-    pixels whose depth was filled in (the reference's raw == 0), excluded from normals.
+    pixels whose depth was filled in (the reference's raw == 0), excluded from normals;
+    exact: compute ``normalized`` / ``ha`` in float64 like ``gupta`` (slower; the default
+    float32 path agrees to within the tolerances of tests/test_hha_fast.py).
     """
     return compute_hha(depth_m, intrinsics, encoding=encoding, gravity=gravity, camera_height=camera_height,
-                       ranges=ranges, missing=missing).image
+                       ranges=ranges, missing=missing, exact=exact).image
+
+
+def _compute_float32(d: np.ndarray, intrinsics: Intrinsics, encoding: str, g: np.ndarray | None,
+                     camera_height: float | None, ranges: HhaRanges, missing: np.ndarray | None,
+                     min_gravity_normals: int) -> HhaResult:
+    """The network encodings in float32; no work that the given inputs make unnecessary
+    (no 21x21 normals when gravity is given, no height at all for ``ha``)."""
+    import cv2
+
+    from .hha_float32 import angle_deg_f32, estimate_gravity_f32, height_cm_f32, scale_u8
+
+    d = d.astype(np.float32, copy=False)
+    filled = (d > 0) & (d < np.inf)  # NaN compares false
+    if not filled.any():
+        channels = 2 if encoding == "ha" else 3
+        return HhaResult(np.zeros(intrinsics.shape + (channels,), np.uint8), g, all_invalid=True,
+                         notes=["no valid depth"])
+    valid = filled if missing is None else filled & ~missing
+    estimated = g is None
+    if g is None:
+        g = estimate_gravity_f32(d, valid, intrinsics, min_gravity_normals)
+    planes = [scale_u8(d, ranges.depth_min, ranges.depth_max, invert=True)]
+    if encoding == "normalized":
+        height, _ = height_cm_f32(d, intrinsics, g, camera_height, filled)
+        planes.append(scale_u8(height, ranges.height_min, ranges.height_max, unit=0.01))
+    planes.append(scale_u8(angle_deg_f32(d, valid, filled, intrinsics, g), ranges.angle_min, ranges.angle_max))
+    img = cv2.merge(planes)
+    img = cv2.bitwise_and(img, img, mask=valid.view(np.uint8))  # 0 = invalid depth
+    return HhaResult(img, g, gravity_estimated=estimated)

@@ -29,60 +29,68 @@ def _box(x: np.ndarray, radius: int) -> np.ndarray:
     return cv2.boxFilter(x, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
 
 
-def _sep(x: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
-    return cv2.sepFilter2D(x, -1, kx, ky, borderType=cv2.BORDER_CONSTANT)
+def _sep(x: np.ndarray, kx: np.ndarray, ky: np.ndarray, ddepth: int = -1) -> np.ndarray:
+    return cv2.sepFilter2D(x, ddepth, kx, ky, borderType=cv2.BORDER_CONSTANT)
 
 
-def plane_normals_raw(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, radius: int,
-                      z_points: np.ndarray | None = None):
-    """Normals (a, b, c) as three planar float64 HxW arrays, oriented but not normalised.
+def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_filled: np.ndarray,
+                    u_c: np.ndarray, v_r: np.ndarray, fx: float, fy: float):
+    """The window-local fit 1/Z = alpha*dx + beta*dy + gamma, oriented away from the camera.
 
-    z: camera depth (any unit, float64), used where ``valid``; valid: bool HxW;
-    z_points: the depth used to orient the normal (defaults to ``z``; the reference keeps
-    the unmasked, filled depth here). Normals point away from the camera (n . P >= 0).
-    A window without any valid sample gives (0, 0, 0), i.e. NaN once normalised.
+    inv: 1/Z where valid, 0 elsewhere (float64 for the exact path, float32 for the fast
+    one; the result has its dtype); valid: bool; centre_filled: bool, where the point used
+    for orientation has Z > 0; u_c, v_r: (c - cx)/fx per column, (r - cy)/fy per row.
+    Returns (alpha, beta, gamma), each scaled by a positive per-window factor (the
+    adjugate's determinant up to a constant); (0, 0, 0) for a window without samples.
     """
-    h, w = z.shape
+    dtype = inv.dtype
     k = 2 * radius + 1
-    m32 = valid.astype(np.float32)
-    inv = np.zeros(z.shape, np.float64)
-    np.divide(1.0, z, out=inv, where=valid)
-    ramp64 = np.arange(-radius, radius + 1, dtype=np.float64)
-    ones64 = np.ones(k, np.float64)
-    t_1 = _box(inv, radius)
-    alpha = _sep(inv, ramp64, ones64)
-    beta = _sep(inv, ones64, ramp64)
-    s_m = _box(m32, radius)
+    ramp = np.arange(-radius, radius + 1, dtype=dtype)
+    ones = np.ones(k, dtype)
+    if dtype == np.float64:
+        t_1 = _box(inv, radius)
+    else:  # float32: direct sums are as fast as running sums here and leave no residues
+        t_1 = _sep(inv, ones, ones)
+    alpha = _sep(inv, ramp, ones)
+    beta = _sep(inv, ones, ramp)
+    m8 = np.ascontiguousarray(valid, bool).view(np.uint8)
+    ones32 = np.ones(k, np.float32)
+    s_m = _sep(m8, ones32, ones32, cv2.CV_32F)  # exact: sums of 0/1
 
     full_count = float(k * k)
-    s_dd = float(k * (ramp64 @ ramp64))  # sum of dx^2 (= sum of dy^2) over a full window
+    s_dd = float(k * (ramp.astype(np.float64) @ ramp.astype(np.float64)))  # sum of dx^2 over a full window
     # Full window: the normal matrix is diag(s_dd, s_dd, k^2); alpha = t_x / s_dd, etc.
     # Scaled by the positive constant s_dd, the local solution is (t_x, t_y, t_1 * s_dd / k^2),
     # and gamma > 0 there (every sample has Z > 0), so no flip is needed.
-    gamma = t_1 * (s_dd / full_count)
-    # Running-sum filters leave residues of ~1e-17 in windows without any sample; the
-    # reference's sums are exactly 0 there (-> NaN normal), so force them to 0.
-    empty = s_m == 0
-    np.putmask(alpha, empty, 0.0)
-    np.putmask(beta, empty, 0.0)
-    np.putmask(gamma, empty, 0.0)
-    u_c = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
-    v_r = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
+    gamma = t_1 * dtype.type(s_dd / full_count)
+    if dtype == np.float64:
+        # Running-sum filters leave residues of ~1e-17 in windows without any sample; the
+        # reference's sums are exactly 0 there (-> NaN normal), so force them to 0. (The
+        # float32 path's direct sums of zeros are exactly 0 already.)
+        empty = s_m == 0
+        np.putmask(alpha, empty, 0.0)
+        np.putmask(beta, empty, 0.0)
+        np.putmask(gamma, empty, 0.0)
 
-    partial = (s_m > 0) & (s_m < full_count)
-    if partial.any():
-        rows, cols = np.nonzero(partial)
-        ramp32 = ramp64.astype(np.float32)
-        ones32 = ones64.astype(np.float32)
+    # Windows that are partly empty (holes, the image border) take the general 3x3 solve,
+    # on the gathered pixels only (flat indices into C-contiguous arrays).
+    idx = np.flatnonzero((s_m > 0) & (s_m < full_count))
+    if idx.size:
+        ramp32 = ramp.astype(np.float32)
         sq32 = ramp32 * ramp32
-        # All exact: sums of small integers in float32.
-        sxx = _sep(m32, sq32, ones32)[rows, cols].astype(np.float64)
-        syy = _sep(m32, ones32, sq32)[rows, cols].astype(np.float64)
-        sxy = _sep(m32, ramp32, ramp32)[rows, cols].astype(np.float64)
-        sx = _sep(m32, ramp32, ones32)[rows, cols].astype(np.float64)
-        sy = _sep(m32, ones32, ramp32)[rows, cols].astype(np.float64)
-        sm = s_m[rows, cols].astype(np.float64)
-        bx, by, b1 = alpha[rows, cols], beta[rows, cols], t_1[rows, cols]
+
+        def moment(kx, ky):  # all exact: sums of small integers in float32
+            return _sep(m8, kx, ky, cv2.CV_32F).ravel()[idx].astype(np.float64)
+
+        sxx = moment(sq32, ones32)
+        syy = moment(ones32, sq32)
+        sxy = moment(ramp32, ramp32)
+        sx = moment(ramp32, ones32)
+        sy = moment(ones32, ramp32)
+        sm = s_m.ravel()[idx].astype(np.float64)
+        fa, fb, fg = alpha.ravel(), beta.ravel(), gamma.ravel()  # views
+        bx, by = fa[idx].astype(np.float64), fb[idx].astype(np.float64)
+        b1 = t_1.ravel()[idx].astype(np.float64)
         # adjugate of [[sxx, sxy, sx], [sxy, syy, sy], [sx, sy, sm]] (symmetric); it scales the
         # solution by the window's determinant (>= 0), as the reference's adjugate solve does.
         c00 = syy * sm - sy * sy
@@ -97,13 +105,33 @@ def plane_normals_raw(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, 
         # Orientation: the reference flips by sign(n_z), then by sign(n . P) (sign 0 -> +1).
         # n . P = Z * (a*u + b*v + c) = Z * gamma at the window centre, so with Z > 0 the net
         # rule is "flip where gamma < 0"; a point at the origin (Z = 0) keeps sign(n_z).
-        zp = (z if z_points is None else z_points)[rows, cols]
-        c_p = ga - intrinsics.fx * al * u_c[cols] - intrinsics.fy * be * v_r[rows]
-        sign = np.where(np.where(zp > 0, ga < 0, c_p < 0), -1.0, 1.0)
-        alpha[rows, cols] = al * sign
-        beta[rows, cols] = be * sign
-        gamma[rows, cols] = ga * sign
+        w = u_c.shape[0]
+        rows, cols = np.divmod(idx, w)
+        c_p = ga - fx * al * u_c[cols] - fy * be * v_r[rows]
+        sign = np.where(np.where(centre_filled.ravel()[idx], ga < 0, c_p < 0), -1.0, 1.0)
+        fa[idx] = al * sign
+        fb[idx] = be * sign
+        fg[idx] = ga * sign
+    return alpha, beta, gamma
 
+
+def plane_normals_raw(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, radius: int,
+                      z_points: np.ndarray | None = None):
+    """Normals (a, b, c) as three planar float64 HxW arrays, oriented but not normalised.
+
+    z: camera depth (any unit, float64), used where ``valid``; valid: bool HxW;
+    z_points: the depth used to orient the normal (defaults to ``z``; the reference keeps
+    the unmasked, filled depth here). Normals point away from the camera (n . P >= 0).
+    A window without any valid sample gives (0, 0, 0), i.e. NaN once normalised.
+    """
+    h, w = z.shape
+    inv = np.zeros(z.shape, np.float64)
+    np.divide(1.0, z, out=inv, where=valid)
+    u_c = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
+    v_r = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
+    zp = z if z_points is None else z_points
+    alpha, beta, gamma = local_plane_fit(inv, np.ascontiguousarray(valid, bool), radius, zp > 0,
+                                         u_c, v_r, intrinsics.fx, intrinsics.fy)
     a = np.multiply(alpha, intrinsics.fx, out=alpha)
     b = np.multiply(beta, intrinsics.fy, out=beta)
     c = gamma - a * u_c[None, :]

@@ -1,0 +1,168 @@
+"""Float32 HHA geometry for the network encodings (``normalized``, ``ha``).
+
+The network encodings need not be bit-compatible with the MATLAB reference (only
+``gupta`` must be), so they take this path: float32 throughout, cv2 box and separable
+filters with zero padding (BORDER_CONSTANT), and the 3x3 least-squares solve in closed
+form on whole arrays, without a per-pixel branch or gather.
+
+The plane fit is the one of :mod:`edge.depth.normals`: 1/Z = alpha*dx + beta*dy + gamma in
+window-local pixel offsets, solved with the adjugate of the normal matrix of (dx, dy, 1).
+That matrix holds sums of small integers (the validity mask times dx^2, dx*dy, ...), so
+its entries are exact in float32, and for a 7x7 window so are its cofactors (all below
+2^24). A window without any valid sample therefore has all-zero cofactors and gives the
+normal (0, 0, 0) -> angle 180, exactly as the reference's "empty window is NaN" rule
+(pitfall 8 of the notes cannot happen: the data residues are multiplied by exact zeros).
+
+Where it differs from the exact (float64) path: the data sums (1/Z weighted by 1, dx, dy)
+are float32, about 1e-7 relative. The angle differs by well under 0.1 degree on
+well-supported pixels (7x7 window with 0 or >= 11 valid samples); on windows with 1-10
+samples the fit is ill-conditioned and any two implementations disagree (pitfall 10).
+tests/test_hha_fast.py states and checks the tolerances.
+
+Gravity, when it has to be estimated here, comes from 21x21-footprint plane fits on a
+grid subsampled by ``GRAVITY_STRIDE`` (the depth sampled every 2nd pixel, fitted in 11x11
+windows of that grid, i.e. the same footprint with a quarter of the samples), followed by
+the reference's 45/15 degree iterations. It agrees with the exact estimate to a small
+fraction of a degree (tested); ``gupta`` always uses the exact one.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from ..frame import Intrinsics
+from .gravity import gravity_from_normals, rotation_to_gravity
+from .normals import local_plane_fit
+
+GRAVITY_STRIDE = 2
+
+
+def _inverse_depth(depth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """1/Z where valid, else 0 (float32)."""
+    inv = cv2.divide(1.0, np.ascontiguousarray(depth_m))
+    return cv2.bitwise_and(inv, inv, mask=np.ascontiguousarray(valid, bool).view(np.uint8))
+
+
+def _pixel_rays(intr: Intrinsics):
+    u = ((np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx).astype(np.float32)
+    v = ((np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy).astype(np.float32)
+    return u, v
+
+
+def _camera_normals(alpha, beta, gamma, intr: Intrinsics, u, v):
+    """Local fit -> camera-frame normal (a, b, c) of the plane aX + bY + cZ = 1 (not normalised)."""
+    a = alpha * np.float32(intr.fx)
+    b = beta * np.float32(intr.fy)
+    c = gamma - a * u[None, :]
+    c -= b * v[:, None]
+    return a, b, c
+
+
+def angle_deg_f32(depth_m: np.ndarray, valid: np.ndarray, filled: np.ndarray, intr: Intrinsics,
+                  g: np.ndarray, radius: int = 3) -> np.ndarray:
+    """Degrees between the 7x7 plane-fit normal and gravity g; 180 where the window is empty.
+
+    depth_m: float32 metres (used where ``valid``); filled: bool, where the (filled) depth is
+    positive; the normal is oriented away from the camera as the reference does.
+    """
+    u, v = _pixel_rays(intr)
+    alpha, beta, gamma = local_plane_fit(_inverse_depth(depth_m, valid), valid, radius, filled,
+                                         u, v, intr.fx, intr.fy)
+    gx, gy, gz = (float(x) for x in g)
+    fx, fy = np.float32(intr.fx), np.float32(intr.fy)
+    # n = (a, b, c) = (fx*alpha, fy*beta, gamma - a*u - b*v); n . g folds into per-column and
+    # per-row coefficients of alpha and beta.
+    dot = alpha * (fx * (np.float32(gx) - u * np.float32(gz)))[None, :]
+    dot += beta * (fy * (np.float32(gy) - v * np.float32(gz)))[:, None]
+    dot += gamma * np.float32(gz)
+    a = alpha * fx
+    b = beta * fy
+    c = gamma - a * u[None, :]
+    c -= b * v[:, None]
+    norm = np.multiply(a, a, out=a)
+    norm += np.multiply(b, b, out=b)
+    norm += np.multiply(c, c, out=c)
+    np.sqrt(norm, out=norm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.divide(dot, norm, out=dot)
+    # an empty window has n = 0 -> NaN; fmax maps it to -1 -> 180 degrees (MATLAB max(-1, NaN) = -1)
+    np.fmax(cos, np.float32(-1.0), out=cos)
+    np.fmin(cos, np.float32(1.0), out=cos)
+    np.arccos(cos, out=cos)
+    cos *= np.float32(180.0 / math.pi)
+    return cos
+
+
+def height_cm_f32(depth_m: np.ndarray, intr: Intrinsics, g: np.ndarray, camera_height: float | None,
+                  filled: np.ndarray):
+    """Height in cm: above the ground when camera_height (m) is given, else above the lowest point
+    (with the reference's -90/-130 cm virtual floor). NaN where the depth is NaN (the caller
+    zeroes invalid pixels). Returns (height, floor_cm or None)."""
+    from .hha import FLOOR_FALLBACK_CM
+
+    r = rotation_to_gravity(g)
+    u, v = _pixel_rays(intr)
+    # h = -(R^T P)_y = -Z * (R01*u + R11*v + R21), in cm
+    factor = (np.float32(-100.0 * r[0, 1]) * u)[None, :] + \
+        (np.float32(-100.0 * r[1, 1]) * v + np.float32(-100.0 * r[2, 1]))[:, None]
+    height = np.multiply(depth_m, factor, out=factor)
+    if camera_height is not None:
+        height += np.float32(100.0 * camera_height)
+        return height, None
+    # the reference's lowest point counts pixels without depth as the camera centre (h = 0)
+    low = float(np.fmin.reduce(height, axis=None, initial=np.inf, where=filled))
+    floor = min(low, 0.0) if not filled.all() else low
+    if floor > FLOOR_FALLBACK_CM[0]:
+        floor = FLOOR_FALLBACK_CM[1]
+    height -= np.float32(floor)
+    return height, floor
+
+
+def gravity_normals_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics,
+                        stride: int = GRAVITY_STRIDE, radius: int = 10) -> np.ndarray:
+    """Unit normals (3 x K, float64) of plane fits with a (2*radius+1)-pixel footprint on a
+    grid subsampled by ``stride``: the fit uses every ``stride``-th sample of the footprint."""
+    sub_r = max(1, round(radius / stride))
+    d = depth_m[::stride, ::stride]
+    ok = valid[::stride, ::stride]
+    h, w = d.shape
+    # the subsampled grid's pixel (i, j) is the full grid's (stride*i, stride*j)
+    sub = Intrinsics(intr.fx / stride, intr.fy / stride, intr.cx / stride, intr.cy / stride, w, h)
+    u, v = _pixel_rays(sub)
+    alpha, beta, gamma = local_plane_fit(_inverse_depth(d, ok), ok, sub_r, np.ascontiguousarray(d > 0),
+                                         u, v, sub.fx, sub.fy)
+    a, b, c = _camera_normals(alpha, beta, gamma, sub, u, v)
+    norm2 = a * a
+    norm2 += b * b
+    norm2 += c * c
+    keep = norm2 > 0
+    inv_norm = 1.0 / np.sqrt(norm2[keep].astype(np.float64))
+    return np.stack([a[keep] * inv_norm, b[keep] * inv_norm, c[keep] * inv_norm])
+
+
+def estimate_gravity_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics, min_normals: int,
+                         stride: int = GRAVITY_STRIDE) -> np.ndarray:
+    from .gravity import GravityEstimateError
+
+    n = gravity_normals_f32(depth_m, valid, intr, stride)
+    # each subsampled normal stands for stride^2 pixels of the full grid
+    if n.shape[1] * stride * stride < min_normals:
+        raise GravityEstimateError(f"gravity: only about {n.shape[1] * stride * stride} normals (need {min_normals})")
+    return gravity_from_normals(n)
+
+
+def scale_u8(x: np.ndarray, lo: float, hi: float, invert: bool = False, unit: float = 1.0) -> np.ndarray:
+    """Linear map of unit*x over [lo, hi] (clipped) onto [1, 255] as uint8; inverted maps lo to 255.
+
+    One saturating cv2 pass (rounding half to even, NaN -> 0) and a clip at 1; the caller
+    zeroes invalid pixels afterwards.
+    """
+    k = 254.0 / (hi - lo)
+    if invert:  # 255 - k (x - lo)
+        scale, offset = -k * unit, 255.0 + k * lo
+    else:  # 1 + k (x - lo)
+        scale, offset = k * unit, 1.0 - k * lo
+    out = cv2.addWeighted(x, scale, x, 0.0, offset, dtype=cv2.CV_8U)
+    return cv2.max(out, 1)
