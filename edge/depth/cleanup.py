@@ -60,10 +60,11 @@ def _check(depth_m, where: str = "depth") -> np.ndarray:
 def invalidate(depth_m: np.ndarray, min_m: float, max_m: float) -> np.ndarray:
     """0, NaN, inf and values outside [min_m, max_m] -> NaN (a new float32 array)."""
     d = _check(depth_m)
-    with np.errstate(invalid="ignore"):
-        bad = ~((d >= min_m) & (d <= max_m) & (d > 0))
+    # inclusive [lo, max_m]; lo > 0 also rejects 0 when min_m is 0; NaN is never in range
+    lo = max(float(min_m), float(np.nextafter(np.float32(0), np.float32(1))))
+    bad = cv2.inRange(d, lo, float(max_m)) == 0
     out = d.copy()
-    out[bad] = np.nan
+    np.copyto(out, np.float32(np.nan), where=bad)
     return out
 
 
@@ -74,17 +75,21 @@ def remove_flying_pixels(depth_m: np.ndarray, abs_m: float = 0.05, rel: float = 
     are the twig itself or farther, never both nearer and farther.
     """
     d = _check(depth_m)
-    valid = np.isfinite(d)
     k = np.ones((3, 3), np.uint8)
-    near_src = np.where(valid, d, np.float32(np.inf))
-    far_src = np.where(valid, d, np.float32(0))
+    near_src = d.copy()
+    cv2.patchNaNs(near_src, float("inf"))  # invalid neighbours are neither nearer ...
+    far_src = d.copy()
+    cv2.patchNaNs(far_src, 0.0)  # ... nor farther
     nearest = cv2.erode(near_src, k, borderType=cv2.BORDER_CONSTANT, borderValue=float("inf"))
     farthest = cv2.dilate(far_src, k, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
-    thr = np.float32(abs_m) + np.float32(rel) * d
+    thr = np.float32(rel) * d
+    thr += np.float32(abs_m)
+    # comparisons with NaN are false, so invalid pixels are never flying
     with np.errstate(invalid="ignore"):
-        flying = valid & (d - nearest > thr) & (farthest - d > thr)
+        flying = np.subtract(d, nearest, out=nearest) > thr
+        flying &= np.subtract(farthest, d, out=farthest) > thr
     out = d.copy()
-    out[flying] = np.nan
+    np.copyto(out, np.float32(np.nan), where=flying)
     return out
 
 
@@ -95,12 +100,13 @@ def median_filter(depth_m: np.ndarray, size: int) -> np.ndarray:
         return d.copy()
     if size not in MEDIAN_SIZES:
         raise ValueError(f"median_size: expected one of {MEDIAN_SIZES}, got {size}")
-    z = np.nan_to_num(d, nan=0.0).astype(np.float32)
+    z = d.copy()
+    cv2.patchNaNs(z, 0.0)
     if size <= 5:
         m = cv2.medianBlur(z, size)  # exact for float32 up to 5x5 (border: replicate)
     else:
         m = _median_exact(z, size)
-    m[m <= 0] = np.nan
+    np.copyto(m, np.float32(np.nan), where=m <= 0)
     return m
 
 
@@ -118,6 +124,13 @@ def _median_exact(z: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
+def _component_areas(lab: np.ndarray, n: int) -> np.ndarray:
+    """Pixel count per label (labels 0..n-1); a histogram is cheaper than cv2's full stats."""
+    if n <= 65536:
+        return cv2.calcHist([lab.astype(np.uint16)], [0], None, [n], [0, n]).ravel()
+    return np.bincount(lab.ravel(), minlength=n)
+
+
 def fill_small_holes(depth_m: np.ndarray, max_px: int = 16, radius: int = 3, rel: float = 0.05) -> np.ndarray:
     """Fill invalid regions of at most ``max_px`` pixels with the mean of the valid depths within
     ``radius``, where those agree (max/min <= 1 + rel): a hole across an edge stays a hole,
@@ -127,8 +140,8 @@ def fill_small_holes(depth_m: np.ndarray, max_px: int = 16, radius: int = 3, rel
     out = d.copy()
     if max_px <= 0 or not invalid.any() or invalid.all():
         return out
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(invalid.astype(np.uint8), connectivity=4)
-    small_ids = np.nonzero(stats[:, cv2.CC_STAT_AREA] <= max_px)[0]
+    n, lab = cv2.connectedComponents(invalid.view(np.uint8), connectivity=4)
+    small_ids = np.nonzero(_component_areas(lab, n) <= max_px)[0]
     small_ids = small_ids[small_ids > 0]
     if small_ids.size == 0:
         return out
