@@ -215,29 +215,35 @@ def angle_with_gravity(a: np.ndarray, b: np.ndarray, c: np.ndarray, g: np.ndarra
     np.sqrt(norm2, out=norm2)
     with np.errstate(divide="ignore", invalid="ignore"):
         cos /= norm2
-    # MATLAB's max(-1, NaN) is -1: a pixel without a normal gets 180 degrees
-    np.nan_to_num(cos, copy=False, nan=-1.0)
-    np.clip(cos, -1.0, 1.0, out=cos)
+    # MATLAB's max(-1, NaN) is -1: a pixel without a normal gets 180 degrees (fmax does the same)
+    np.fmax(cos, -1.0, out=cos)
+    np.fmin(cos, 1.0, out=cos)
     return np.degrees(np.arccos(cos, out=cos), out=cos)
 
 
 def round_half_away_u8(x: np.ndarray) -> np.ndarray:
-    """MATLAB uint8(): round half away from zero, saturate to [0, 255], NaN -> 0."""
-    y = np.floor(np.abs(x) + 0.5)
-    np.copysign(y, x, out=y)
-    np.nan_to_num(y, copy=False, nan=0.0)
-    np.clip(y, 0, 255, out=y)
-    return y.astype(np.uint8)
+    """MATLAB uint8(): round half away from zero, saturate to [0, 255], NaN -> 0.
+
+    floor(x + 0.5) is round-half-away for x >= 0, and every x < 0 saturates to 0 either way,
+    so no sign handling is needed. The integral result goes through one saturating cv2 pass
+    (integers convert exactly; NaN -> 0; values above 255 -> 255).
+    """
+    import cv2
+
+    y = np.add(x, 0.5)
+    np.floor(y, out=y)
+    np.minimum(y, 255.0, out=y)  # keeps +inf off cv2's saturate (which maps inf to 0); NaN stays NaN -> 0
+    return cv2.addWeighted(y, 1.0, y, 0.0, 0.0, dtype=cv2.CV_8U)
 
 
 def encode_gupta(geo: HhaGeometry) -> np.ndarray:
     """The reference's constants. Invalid depth has no code here: it reads as near (255)."""
-    disparity = 31000.0 / np.maximum(geo.z_cm, 100.0)
-    out = np.empty(geo.z_cm.shape + (3,), np.uint8)
-    out[..., 0] = round_half_away_u8(disparity)
-    out[..., 1] = round_half_away_u8(geo.height_cm)
-    out[..., 2] = round_half_away_u8(geo.angle_deg + 38.0)
-    return out
+    import cv2
+
+    disparity = np.maximum(geo.z_cm, 100.0)
+    np.divide(31000.0, disparity, out=disparity)
+    angle = np.add(geo.angle_deg, 38.0)
+    return cv2.merge([round_half_away_u8(disparity), round_half_away_u8(geo.height_cm), round_half_away_u8(angle)])
 
 
 def _scale(x: np.ndarray, lo: float, hi: float, invert: bool = False) -> np.ndarray:

@@ -125,12 +125,13 @@ def plane_normals_raw(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, 
     A window without any valid sample gives (0, 0, 0), i.e. NaN once normalised.
     """
     h, w = z.shape
-    inv = np.zeros(z.shape, np.float64)
-    np.divide(1.0, z, out=inv, where=valid)
+    valid = np.ascontiguousarray(valid, bool)
+    inv = cv2.divide(1.0, np.ascontiguousarray(z, np.float64))  # IEEE 1/z, as np.divide
+    inv = cv2.bitwise_and(inv, inv, mask=valid.view(np.uint8))  # 0 where not valid
     u_c = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
     v_r = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
     zp = z if z_points is None else z_points
-    alpha, beta, gamma = local_plane_fit(inv, np.ascontiguousarray(valid, bool), radius, zp > 0,
+    alpha, beta, gamma = local_plane_fit(inv, valid, radius, zp > 0,
                                          u_c, v_r, intrinsics.fx, intrinsics.fy)
     a = np.multiply(alpha, intrinsics.fx, out=alpha)
     b = np.multiply(beta, intrinsics.fy, out=beta)
