@@ -224,14 +224,17 @@ def angle_with_gravity(a: np.ndarray, b: np.ndarray, c: np.ndarray, g: np.ndarra
 def round_half_away_u8(x: np.ndarray) -> np.ndarray:
     """MATLAB uint8(): round half away from zero, saturate to [0, 255], NaN -> 0.
 
-    floor(x + 0.5) is round-half-away for x >= 0, and every x < 0 saturates to 0 either way,
-    so no sign handling is needed. The integral result goes through one saturating cv2 pass
-    (integers convert exactly; NaN -> 0; values above 255 -> 255).
+    For x >= 0 that is floor(x) + (frac >= 0.5), with frac = x - floor(x) exact in floating
+    point (floor(x + 0.5) is not: 0.49999999999999994 + 0.5 rounds to 1.0). Every x < 0
+    saturates to 0 either way, so no sign handling is needed. The integral result goes
+    through one saturating cv2 pass (integers convert exactly; NaN -> 0).
     """
     import cv2
 
-    y = np.add(x, 0.5)
-    np.floor(y, out=y)
+    y = np.floor(x)
+    with np.errstate(invalid="ignore"):
+        up = np.subtract(x, y) >= 0.5
+    y += up
     np.minimum(y, 255.0, out=y)  # keeps +inf off cv2's saturate (which maps inf to 0); NaN stays NaN -> 0
     return cv2.addWeighted(y, 1.0, y, 0.0, 0.0, dtype=cv2.CV_8U)
 
