@@ -23,6 +23,8 @@ import numpy as np
 STAGES_DEG = (45.0, 15.0)
 ITERATIONS = 5
 DOWN = np.array([0.0, 1.0, 0.0])
+#: float32 classification error (~1e-7) is kept far inside this widening of the candidate band
+FLOAT32_MARGIN = 1e-5
 
 
 class GravityEstimateError(ValueError):
@@ -65,11 +67,31 @@ def _weighted_outer(n: np.ndarray, wt: np.ndarray) -> np.ndarray:
     return (n * wt) @ n.T
 
 
+def _outer_products(n: np.ndarray) -> np.ndarray:
+    """The six distinct entries of n n^T per normal (6 x K): xx, xy, xz, yy, yz, zz."""
+    x, y, z = n
+    return np.stack([x * x, x * y, x * z, y * y, y * z, z * z])
+
+
+def _matrix(p: np.ndarray, wt: np.ndarray) -> np.ndarray:
+    """sum_i wt_i n_i n_i^T from the six product rows p (6 x K)."""
+    xx, xy, xz, yy, yz, zz = p @ wt
+    return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+
+
 def gravity_from_normals(normals: np.ndarray, start=DOWN, band: float = 0.03) -> np.ndarray:
-    """Gravity (unit, camera frame, pointing down) from unit normals, 3 x K planar (no NaN)."""
+    """Gravity (unit, camera frame, pointing down) from unit normals, 3 x K planar (no NaN).
+
+    A full pass classifies every normal once, in float32 (only normals farther than
+    ``band`` + FLOAT32_MARGIN from both thresholds get a fixed class there, so float32's
+    1e-7 cannot change one),
+    and sums them as (6 x K products) @ (class weights), one matrix-vector product.
+    """
     n = np.ascontiguousarray(normals, np.float64)
     if n.ndim != 2 or n.shape[0] != 3:
         raise ValueError(f"normals: expected a 3 x K array, got shape {n.shape}")
+    n32 = n.astype(np.float32)
+    products = _outer_products(n)
     g = np.asarray(start, np.float64).copy()
     for t in STAGES_DEG:
         cos_t, sin_t = math.cos(math.radians(t)), math.sin(math.radians(t))
@@ -79,10 +101,15 @@ def gravity_from_normals(normals: np.ndarray, start=DOWN, band: float = 0.03) ->
             if g_ref is None or np.linalg.norm(g - g_ref) > band:
                 # Full pass: classify every normal against the current g.
                 g_ref = g.copy()
-                abs_s = np.abs(g_ref @ n)
-                near = np.abs(abs_s - cos_t) <= band
-                near |= np.abs(abs_s - sin_t) <= band
-                a_fixed = _weighted_outer(n, np.where(near, 0.0, _classes(abs_s, cos_t, sin_t)))
+                abs_s = np.abs(g_ref.astype(np.float32) @ n32)
+                m = band + FLOAT32_MARGIN
+                wall = abs_s < np.float32(sin_t - m)
+                floor = abs_s > np.float32(cos_t + m)
+                near = np.abs(abs_s - np.float32(cos_t)) <= np.float32(m)
+                near |= np.abs(abs_s - np.float32(sin_t)) <= np.float32(m)
+                fixed_wt = wall.astype(np.float64)
+                fixed_wt -= floor
+                a_fixed = _matrix(products, fixed_wt)
                 cand = n[:, near]
                 prev_cls = None
             cls = _classes(np.abs(g @ cand), cos_t, sin_t)
