@@ -70,10 +70,11 @@ def test_float32_angle_and_height_in_physical_units():
     assert none is None and np.abs(h_cam - geo_cam.height_cm)[filled].max() < 0.01
 
 
-@pytest.mark.parametrize("pitch_deg", [10, 15, 20])
-def test_float32_gravity_estimate_close_to_exact_and_truth(pitch_deg):
-    intr, depth, g_true, _ = scene(pitch_deg)
+@pytest.mark.parametrize("pitch_deg,w,h", [(10, 160, 120), (20, 160, 120), (15, 320, 240)])
+def test_float32_gravity_estimate_close_to_exact_and_truth(pitch_deg, w, h):
+    intr, depth, g_true, _ = scene(pitch_deg, w, h)
     valid = np.isfinite(depth) & (depth > 0)
+    assert F.gravity_stride(w) == w // 160  # subsampled 2x at 320 px
     g_fast = F.estimate_gravity_f32(depth, valid, intr, 500)
     g_exact = estimate_gravity(depth, intr)
     assert math.degrees(math.acos(min(1.0, float(g_fast @ g_exact)))) < 0.3

@@ -20,10 +20,11 @@ samples the fit is ill-conditioned and any two implementations disagree (pitfall
 tests/test_hha_fast.py states and checks the tolerances.
 
 Gravity, when it has to be estimated here, comes from 21x21-footprint plane fits on a
-grid subsampled by ``GRAVITY_STRIDE`` (the depth sampled every 2nd pixel, fitted in 11x11
-windows of that grid, i.e. the same footprint with a quarter of the samples), followed by
-the reference's 45/15 degree iterations. It agrees with the exact estimate to a small
-fraction of a degree (tested); ``gupta`` always uses the exact one.
+grid subsampled by :func:`gravity_stride` (s = 1 at 160 px width, 2 at 320, 3 at 480, 4 from
+640; the depth sampled every s-th pixel and fitted in (2*round(10/s)+1)^2 windows of that
+grid, i.e. about the same footprint with 1/s^2 of the samples), followed by the reference's
+45/15 degree iterations. It agrees with the exact estimate within 0.3 degrees on the test
+scenes (measured: <= 0.1 at 512x424 with s = 3); ``gupta`` always uses the exact one.
 """
 from __future__ import annotations
 
@@ -36,7 +37,13 @@ from ..frame import Intrinsics
 from .gravity import gravity_from_normals, rotation_to_gravity
 from .normals import local_plane_fit
 
-GRAVITY_STRIDE = 2
+#: pixels of the full grid per gravity-grid step: about one per 160 pixels of width, at most 4
+#: (so the subsampled grid keeps >= ~160 columns and the 21x21 footprint >= 5 samples across)
+GRAVITY_MAX_STRIDE = 4
+
+
+def gravity_stride(width: int) -> int:
+    return int(min(GRAVITY_MAX_STRIDE, max(1, round(width / 160))))
 
 
 def _inverse_depth(depth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -121,7 +128,7 @@ def height_cm_f32(depth_m: np.ndarray, intr: Intrinsics, g: np.ndarray, camera_h
 
 
 def gravity_normals_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics,
-                        stride: int = GRAVITY_STRIDE, radius: int = 10) -> np.ndarray:
+                        stride: int, radius: int = 10) -> np.ndarray:
     """Unit normals (3 x K, float64) of plane fits with a (2*radius+1)-pixel footprint on a
     grid subsampled by ``stride``: the fit uses every ``stride``-th sample of the footprint."""
     sub_r = max(1, round(radius / stride))
@@ -143,9 +150,13 @@ def gravity_normals_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics
 
 
 def estimate_gravity_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics, min_normals: int,
-                         stride: int = GRAVITY_STRIDE) -> np.ndarray:
+                         stride: int | None = None) -> np.ndarray:
     from .gravity import GravityEstimateError
 
+    stride = gravity_stride(intr.width) if stride is None else int(stride)
+    n_valid = int(np.count_nonzero(valid))
+    if n_valid < min_normals:  # as the exact path: too sparse to trust any plane fit
+        raise GravityEstimateError(f"gravity: only {n_valid} valid depth pixels (need {min_normals})")
     n = gravity_normals_f32(depth_m, valid, intr, stride)
     # each subsampled normal stands for stride^2 pixels of the full grid
     if n.shape[1] * stride * stride < min_normals:
