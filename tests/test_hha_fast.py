@@ -122,3 +122,20 @@ def test_invalidate_with_zero_minimum_still_rejects_zero_and_negatives():
     d = np.array([[0.0, -0.0, -1.0, 1e-30, 0.5, 20.0, 20.5, np.nan, np.inf]], np.float32)
     out = invalidate(d, 0.0, 20.0)
     assert np.array_equal(np.isnan(out), [[True, True, True, False, False, False, True, True, True]])
+
+
+def test_bench_hha_and_cleanup_report_fields_and_agreement():
+    import json
+
+    from conftest import arborseg
+
+    p = arborseg("bench", "hha", "--size", "96x72", "--repeat", 2, "--baseline-repeat", 1, "--json", check=True)
+    r = json.loads(p.stdout)
+    for key in ("median_ms", "p99_ms", "fps", "cpu_median_ms", "normalized_given_median_ms",
+                "normalized_given_cpu_median_ms", "baseline_given_median_ms", "speedup_given_vs_baseline"):
+        assert r[key] > 0, key
+    assert r["name"] == "hha" and r["size"] == "96x72" and len(r["load_average"]) == 3
+    assert r["agreement_with_baseline"] > 0.95
+    p = arborseg("bench", "cleanup", "--size", "96x72", "--repeat", 3, "--json", check=True)
+    r = json.loads(p.stdout)
+    assert r["name"] == "cleanup" and r["cpu_median_ms"] > 0 and r["agreement_with_baseline"] == 1.0

@@ -31,6 +31,21 @@ def timings_ms(fn, repeat: int, warmup: int = 2) -> np.ndarray:
     return out
 
 
+def wall_and_cpu_ms(fn, repeat: int, warmup: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Wall-clock and this thread's CPU time per call (ms). On a loaded machine the CPU time
+    is the steadier figure for single-threaded work; report it next to the wall median."""
+    for _ in range(warmup):
+        fn()
+    wall = np.empty(repeat)
+    cpu = np.empty(repeat)
+    for i in range(repeat):
+        t, c = time.perf_counter_ns(), time.thread_time_ns()
+        fn()
+        cpu[i] = (time.thread_time_ns() - c) / 1e6
+        wall[i] = (time.perf_counter_ns() - t) / 1e6
+    return wall, cpu
+
+
 def stats(name: str, samples_ms, **extra) -> dict:
     a = np.asarray(samples_ms, dtype=np.float64)
     med = float(np.median(a))

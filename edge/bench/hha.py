@@ -1,17 +1,23 @@
 """`arborseg bench hha`: HHA encoding of analytic-scene depth, one thread.
 
-Measured in the same process, on the same frames:
-- gupta_full: the fast path, gupta encoding, gravity estimated (the headline median_ms);
-- given_gravity_normalized: the fast path with gravity given (what inference and training use);
-- baseline_gupta_full: the straightforward implementation (edge.depth.hha_baseline), for the ratio.
+Measured in the same process, on the same frames (wall and thread-CPU medians):
+- gupta_full: the exact path, gupta encoding, gravity estimated (the headline median_ms);
+- gupta_given: the exact path with gravity given;
+- normalized_given: the float32 path with gravity and camera height given (what the live
+  graph runs with IMU gravity; the target is at 512x424), and the same encoding on the
+  exact float64 path for comparison;
+- normalized_estimated: the float32 path estimating gravity itself (subsampled grid);
+- baseline_gupta_full / baseline_given: the straightforward implementation
+  (edge.depth.hha_baseline), for the ratios.
 """
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
-from . import parse_size, stats, timings_ms
+from . import parse_size, stats, wall_and_cpu_ms
 
 
 def add_arguments(p) -> None:
@@ -40,18 +46,38 @@ def run(args) -> dict:
     cv2.setNumThreads(1)
     w, h = parse_size(args.size)
     intr, depth, g, cam_h = scene_depth(w, h)
-    full = timings_ms(lambda: hha(depth, intr, encoding="gupta"), args.repeat)
-    given = timings_ms(lambda: hha(depth, intr, encoding="normalized", gravity=g, camera_height=cam_h), args.repeat)
-    given_gupta = timings_ms(lambda: hha(depth, intr, encoding="gupta", gravity=g), args.repeat)
-    base = timings_ms(lambda: hha_gupta_baseline(depth, intr), args.baseline_repeat, warmup=1)
+    n, nb = args.repeat, args.baseline_repeat
+    measured = {
+        "gupta_full": wall_and_cpu_ms(lambda: hha(depth, intr, encoding="gupta"), n),
+        "gupta_given": wall_and_cpu_ms(lambda: hha(depth, intr, encoding="gupta", gravity=g), n),
+        "normalized_given": wall_and_cpu_ms(
+            lambda: hha(depth, intr, encoding="normalized", gravity=g, camera_height=cam_h), n),
+        "ha_given": wall_and_cpu_ms(lambda: hha(depth, intr, encoding="ha", gravity=g), n),
+        "normalized_given_exact": wall_and_cpu_ms(
+            lambda: hha(depth, intr, encoding="normalized", gravity=g, camera_height=cam_h, exact=True), n),
+        "normalized_estimated": wall_and_cpu_ms(
+            lambda: hha(depth, intr, encoding="normalized", camera_height=cam_h), n),
+        "baseline_gupta_full": wall_and_cpu_ms(lambda: hha_gupta_baseline(depth, intr), nb, warmup=1),
+        "baseline_given": wall_and_cpu_ms(lambda: hha_gupta_baseline(depth, intr, gravity=g), nb, warmup=1),
+    }
+    med = {k: float(np.median(wall)) for k, (wall, _) in measured.items()}
+    cpu = {k: float(np.median(c)) for k, (_, c) in measured.items()}
     same = float(np.mean(hha(depth, intr, encoding="gupta") == hha_gupta_baseline(depth, intr)))
+    extra = {f"{k}_median_ms": v for k, v in med.items() if k != "gupta_full"}
+    extra.update({f"{k}_cpu_median_ms": v for k, v in cpu.items()})
     return stats(
-        "hha", full, size=f"{w}x{h}", threads=1,
-        given_gravity_normalized_median_ms=float(np.median(given)),
-        given_gravity_gupta_median_ms=float(np.median(given_gupta)),
-        baseline_gupta_full_median_ms=float(np.median(base)),
-        speedup_vs_baseline=float(np.median(base) / np.median(full)),
+        "hha", measured["gupta_full"][0], size=f"{w}x{h}", threads=1,
+        cpu_median_ms=cpu["gupta_full"],
+        **extra,
+        # names of the first version of this bench, kept for scripts that read them
+        given_gravity_normalized_median_ms=med["normalized_given"],
+        given_gravity_gupta_median_ms=med["gupta_given"],
+        speedup_vs_baseline=med["baseline_gupta_full"] / med["gupta_full"],
+        speedup_given_vs_baseline=med["baseline_given"] / med["normalized_given"],
+        speedup_gupta_given_vs_baseline=med["baseline_given"] / med["gupta_given"],
         agreement_with_baseline=same,
-        note="median_ms: gupta encoding incl. gravity estimation; baseline = straightforward "
-             "box-filter implementation of the reference (edge.depth.hha_baseline), same frames, same run",
+        load_average=list(os.getloadavg()),
+        note="median_ms: gupta encoding incl. gravity estimation (exact path); *_cpu_median_ms: this thread's "
+             "CPU time; baseline = straightforward box-filter implementation of the reference "
+             "(edge.depth.hha_baseline), same frames, same run",
     )
