@@ -129,12 +129,12 @@ def test_bench_hha_and_cleanup_report_fields_and_agreement():
 
     from conftest import arborseg
 
-    p = arborseg("bench", "hha", "--size", "96x72", "--repeat", 2, "--baseline-repeat", 1, "--json", check=True)
+    p = arborseg("bench", "hha", "--size", "128x96", "--repeat", 2, "--baseline-repeat", 1, "--json", check=True)
     r = json.loads(p.stdout)
     for key in ("median_ms", "p99_ms", "fps", "cpu_median_ms", "normalized_given_median_ms",
                 "normalized_given_cpu_median_ms", "baseline_given_median_ms", "speedup_given_vs_baseline"):
         assert r[key] > 0, key
-    assert r["name"] == "hha" and r["size"] == "96x72" and len(r["load_average"]) == 3
+    assert r["name"] == "hha" and r["size"] == "128x96" and len(r["load_average"]) == 3
     assert r["agreement_with_baseline"] > 0.95
     p = arborseg("bench", "cleanup", "--size", "96x72", "--repeat", 3, "--json", check=True)
     r = json.loads(p.stdout)
