@@ -341,7 +341,8 @@ def _compute_float32(d: np.ndarray, intrinsics: Intrinsics, encoding: str, g: np
     if encoding == "normalized":
         height, _ = height_cm_f32(d, intrinsics, g, camera_height, filled)
         planes.append(scale_u8(height, ranges.height_min, ranges.height_max, unit=0.01))
-    planes.append(scale_u8(angle_deg_f32(d, valid, filled, intrinsics, g), ranges.angle_min, ranges.angle_max))
+    angle_rad = angle_deg_f32(d, valid, filled, intrinsics, g, degrees=False)
+    planes.append(scale_u8(angle_rad, ranges.angle_min, ranges.angle_max, unit=180.0 / math.pi))
     img = cv2.merge(planes)
     img = cv2.bitwise_and(img, img, mask=valid.view(np.uint8))  # 0 = invalid depth
     return HhaResult(img, g, gravity_estimated=estimated)

@@ -68,8 +68,9 @@ def _camera_normals(alpha, beta, gamma, intr: Intrinsics, u, v):
 
 
 def angle_deg_f32(depth_m: np.ndarray, valid: np.ndarray, filled: np.ndarray, intr: Intrinsics,
-                  g: np.ndarray, radius: int = 3) -> np.ndarray:
+                  g: np.ndarray, radius: int = 3, degrees: bool = True) -> np.ndarray:
     """Degrees between the 7x7 plane-fit normal and gravity g; 180 where the window is empty.
+    (Radians with degrees=False: the encoder folds the conversion into its scale.)
 
     depth_m: float32 metres (used where ``valid``); filled: bool, where the (filled) depth is
     positive; the normal is oriented away from the camera as the reference does.
@@ -88,17 +89,15 @@ def angle_deg_f32(depth_m: np.ndarray, valid: np.ndarray, filled: np.ndarray, in
     b = beta * fy
     c = gamma - a * u[None, :]
     c -= b * v[:, None]
-    norm = np.multiply(a, a, out=a)
-    norm += np.multiply(b, b, out=b)
-    norm += np.multiply(c, c, out=c)
-    np.sqrt(norm, out=norm)
+    norm = cv2.magnitude(cv2.magnitude(a, b), c)  # |n| in two passes
     with np.errstate(divide="ignore", invalid="ignore"):
         cos = np.divide(dot, norm, out=dot)
     # an empty window has n = 0 -> NaN; fmax maps it to -1 -> 180 degrees (MATLAB max(-1, NaN) = -1)
     np.fmax(cos, np.float32(-1.0), out=cos)
     np.fmin(cos, np.float32(1.0), out=cos)
     np.arccos(cos, out=cos)
-    cos *= np.float32(180.0 / math.pi)
+    if degrees:
+        cos *= np.float32(180.0 / math.pi)
     return cos
 
 
