@@ -24,7 +24,7 @@ import numpy as np
 
 from ..frame import FrameError, Intrinsics
 from .gravity import GravityEstimateError, gravity_from_normals, rotation_to_gravity
-from .normals import plane_normals_raw
+from .normals import FitInput, fit_input, plane_normals_from
 
 ENCODINGS = ("gupta", "normalized", "ha")
 ANGLE_RADIUS = 3  # 7x7 window for the angle channel
@@ -156,10 +156,10 @@ def estimate_gravity(depth_m: np.ndarray, intrinsics: Intrinsics, *, missing: np
     return _estimate_from(z_cm, valid, intrinsics, min_normals)
 
 
-def _estimate_from(z_cm, valid, intrinsics, min_normals) -> np.ndarray:
+def _estimate_from(z_cm, valid, intrinsics, min_normals, prepared: FitInput | None = None) -> np.ndarray:
     if int(valid.sum()) < min_normals:
         raise GravityEstimateError(f"gravity: only {int(valid.sum())} valid depth pixels (need {min_normals})")
-    a, b, c = plane_normals_raw(z_cm, valid, intrinsics, GRAVITY_RADIUS)
+    a, b, c = plane_normals_from(prepared or fit_input(z_cm, valid, intrinsics), GRAVITY_RADIUS)
     norm2 = a * a
     norm2 += b * b
     norm2 += c * c
@@ -179,9 +179,10 @@ def geometry(depth_m: np.ndarray, intrinsics: Intrinsics, *, gravity=None, camer
     g = _check_gravity(gravity)
     z_cm, valid = _normals_input(d, _check_missing(missing, intrinsics.shape))
     estimated = g is None
+    prepared = fit_input(z_cm, valid, intrinsics)  # shared by both window sizes
     if g is None:
-        g = _estimate_from(z_cm, valid, intrinsics, min_gravity_normals)
-    angle = angle_with_gravity(*plane_normals_raw(z_cm, valid, intrinsics, ANGLE_RADIUS), g)
+        g = _estimate_from(z_cm, valid, intrinsics, min_gravity_normals, prepared)
+    angle = angle_with_gravity(*plane_normals_from(prepared, ANGLE_RADIUS), g)
     height = None
     floor = None
     if need_height:

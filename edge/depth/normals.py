@@ -18,6 +18,8 @@ adjugate solve would, so signs and the "empty window gives NaN" rule carry over.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -115,6 +117,41 @@ def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_fill
     return alpha, beta, gamma
 
 
+@dataclass(frozen=True)
+class FitInput:
+    """What every window radius of one frame shares: 1/Z, the masks and the pixel rays."""
+
+    inv: np.ndarray  # 1/z where valid, 0 elsewhere (float64)
+    valid: np.ndarray  # bool, C-contiguous
+    filled: np.ndarray  # bool: the orienting point has z > 0
+    u_c: np.ndarray  # (c - cx) / fx per column
+    v_r: np.ndarray  # (r - cy) / fy per row
+    fx: float
+    fy: float
+
+
+def fit_input(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics,
+              z_points: np.ndarray | None = None) -> FitInput:
+    h, w = z.shape
+    valid = np.ascontiguousarray(valid, bool)
+    inv = cv2.divide(1.0, np.ascontiguousarray(z, np.float64))  # IEEE 1/z, as np.divide
+    inv = cv2.bitwise_and(inv, inv, mask=valid.view(np.uint8))  # 0 where not valid
+    u_c = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
+    v_r = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
+    zp = z if z_points is None else z_points
+    return FitInput(inv, valid, zp > 0, u_c, v_r, float(intrinsics.fx), float(intrinsics.fy))
+
+
+def plane_normals_from(fi: FitInput, radius: int):
+    """(a, b, c) of :func:`plane_normals_raw` from a prepared :class:`FitInput`."""
+    alpha, beta, gamma = local_plane_fit(fi.inv, fi.valid, radius, fi.filled, fi.u_c, fi.v_r, fi.fx, fi.fy)
+    a = np.multiply(alpha, fi.fx, out=alpha)
+    b = np.multiply(beta, fi.fy, out=beta)
+    c = gamma - a * fi.u_c[None, :]
+    c -= b * fi.v_r[:, None]
+    return a, b, c
+
+
 def plane_normals_raw(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, radius: int,
                       z_points: np.ndarray | None = None):
     """Normals (a, b, c) as three planar float64 HxW arrays, oriented but not normalised.
@@ -124,20 +161,7 @@ def plane_normals_raw(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, 
     the unmasked, filled depth here). Normals point away from the camera (n . P >= 0).
     A window without any valid sample gives (0, 0, 0), i.e. NaN once normalised.
     """
-    h, w = z.shape
-    valid = np.ascontiguousarray(valid, bool)
-    inv = cv2.divide(1.0, np.ascontiguousarray(z, np.float64))  # IEEE 1/z, as np.divide
-    inv = cv2.bitwise_and(inv, inv, mask=valid.view(np.uint8))  # 0 where not valid
-    u_c = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
-    v_r = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
-    zp = z if z_points is None else z_points
-    alpha, beta, gamma = local_plane_fit(inv, valid, radius, zp > 0,
-                                         u_c, v_r, intrinsics.fx, intrinsics.fy)
-    a = np.multiply(alpha, intrinsics.fx, out=alpha)
-    b = np.multiply(beta, intrinsics.fy, out=beta)
-    c = gamma - a * u_c[None, :]
-    c -= b * v_r[:, None]
-    return a, b, c
+    return plane_normals_from(fit_input(z, valid, intrinsics, z_points), radius)
 
 
 def plane_normals(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, radius: int,
