@@ -84,15 +84,17 @@ def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_fill
         def moment(kx, ky):  # all exact: sums of small integers in float32
             return _sep(m8, kx, ky, cv2.CV_32F).ravel()[idx].astype(np.float64)
 
+        def at(x):  # gathered, float64 (a gather is a copy already)
+            return x.ravel()[idx].astype(np.float64, copy=False)
+
         sxx = moment(sq32, ones32)
         syy = moment(ones32, sq32)
         sxy = moment(ramp32, ramp32)
         sx = moment(ramp32, ones32)
         sy = moment(ones32, ramp32)
-        sm = s_m.ravel()[idx].astype(np.float64)
+        sm = at(s_m)
         fa, fb, fg = alpha.ravel(), beta.ravel(), gamma.ravel()  # views
-        bx, by = fa[idx].astype(np.float64), fb[idx].astype(np.float64)
-        b1 = t_1.ravel()[idx].astype(np.float64)
+        bx, by, b1 = at(alpha), at(beta), at(t_1)
         # adjugate of [[sxx, sxy, sx], [sxy, syy, sy], [sx, sy, sm]] (symmetric); it scales the
         # solution by the window's determinant (>= 0), as the reference's adjugate solve does.
         c00 = syy * sm - sy * sy
@@ -107,13 +109,18 @@ def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_fill
         # Orientation: the reference flips by sign(n_z), then by sign(n . P) (sign 0 -> +1).
         # n . P = Z * (a*u + b*v + c) = Z * gamma at the window centre, so with Z > 0 the net
         # rule is "flip where gamma < 0"; a point at the origin (Z = 0) keeps sign(n_z).
-        w = u_c.shape[0]
-        rows, cols = np.divmod(idx, w)
-        c_p = ga - fx * al * u_c[cols] - fy * be * v_r[rows]
-        sign = np.where(np.where(centre_filled.ravel()[idx], ga < 0, c_p < 0), -1.0, 1.0)
-        fa[idx] = al * sign
-        fb[idx] = be * sign
-        fg[idx] = ga * sign
+        flip = ga < 0
+        unfilled = np.flatnonzero(~centre_filled.ravel()[idx])  # few: holes in the filled depth
+        if unfilled.size:
+            rows, cols = np.divmod(idx[unfilled], u_c.shape[0])
+            al_u, be_u, ga_u = al[unfilled], be[unfilled], ga[unfilled]
+            c_p = ga_u - fx * al_u * u_c[cols] - fy * be_u * v_r[rows]
+            flip[unfilled] = c_p < 0
+        for x in (al, be, ga):
+            np.negative(x, out=x, where=flip)
+        fa[idx] = al
+        fb[idx] = be
+        fg[idx] = ga
     return alpha, beta, gamma
 
 
