@@ -11,6 +11,10 @@ Three steps, each a pure function:
    - ``ha``: the normalized depth and angle channels only, for when height is unknown.
 Channel order is R = disparity/depth, G = height, B = angle, as in the reference PNGs.
 
+Two numeric paths: ``gupta`` (and ``exact=True``) is float64 and reproduces the reference;
+``normalized`` and ``ha`` default to the float32 path of :mod:`edge.depth.hha_float32`,
+several times faster and within one uint8 level of the exact path.
+
 Geometry is computed in centimetres, as the reference does, so its constants and
 thresholds (the -90/-130 cm virtual floor) apply unchanged.
 """
@@ -20,10 +24,12 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Mapping
 
+import cv2
 import numpy as np
 
 from ..frame import FrameError, Intrinsics
 from .gravity import GravityEstimateError, gravity_from_normals, rotation_to_gravity
+from .hha_float32 import angle_deg_f32, estimate_gravity_f32, height_cm_f32, scale_u8
 from .normals import FitInput, fit_input, plane_normals_from
 
 ENCODINGS = ("gupta", "normalized", "ha")
@@ -230,8 +236,6 @@ def round_half_away_u8(x: np.ndarray) -> np.ndarray:
     saturates to 0 either way, so no sign handling is needed. The integral result goes
     through one saturating cv2 pass (integers convert exactly; NaN -> 0).
     """
-    import cv2
-
     y = np.floor(x)
     with np.errstate(invalid="ignore"):
         up = np.subtract(x, y) >= 0.5
@@ -242,8 +246,6 @@ def round_half_away_u8(x: np.ndarray) -> np.ndarray:
 
 def encode_gupta(geo: HhaGeometry) -> np.ndarray:
     """The reference's constants. Invalid depth has no code here: it reads as near (255)."""
-    import cv2
-
     disparity = np.maximum(geo.z_cm, 100.0)
     np.divide(31000.0, disparity, out=disparity)
     angle = np.add(geo.angle_deg, 38.0)
@@ -324,10 +326,6 @@ def _compute_float32(d: np.ndarray, intrinsics: Intrinsics, encoding: str, g: np
                      min_gravity_normals: int) -> HhaResult:
     """The network encodings in float32; no work that the given inputs make unnecessary
     (no 21x21 normals when gravity is given, no height at all for ``ha``)."""
-    import cv2
-
-    from .hha_float32 import angle_deg_f32, estimate_gravity_f32, height_cm_f32, scale_u8
-
     d = d.astype(np.float32, copy=False)
     filled = (d > 0) & (d < np.inf)  # NaN compares false
     if not filled.any():
