@@ -1,17 +1,19 @@
 """Float32 HHA geometry for the network encodings (``normalized``, ``ha``).
 
 The network encodings need not be bit-compatible with the MATLAB reference (only
-``gupta`` must be), so they take this path: float32 throughout, cv2 box and separable
-filters with zero padding (BORDER_CONSTANT), and the 3x3 least-squares solve in closed
-form on whole arrays, without a per-pixel branch or gather.
+``gupta`` must be), so they take this path: float32 data throughout, cv2 separable sums with
+zero padding (BORDER_CONSTANT), and no work the given inputs make unnecessary (no 21x21
+normals when gravity is given, no lowest-point search when the camera height is given, no
+height at all for ``ha``; the uint8 scaling is one saturating cv2 pass per channel).
 
-The plane fit is the one of :mod:`edge.depth.normals`: 1/Z = alpha*dx + beta*dy + gamma in
-window-local pixel offsets, solved with the adjugate of the normal matrix of (dx, dy, 1).
-That matrix holds sums of small integers (the validity mask times dx^2, dx*dy, ...), so
-its entries are exact in float32, and for a 7x7 window so are its cofactors (all below
-2^24). A window without any valid sample therefore has all-zero cofactors and gives the
-normal (0, 0, 0) -> angle 180, exactly as the reference's "empty window is NaN" rule
-(pitfall 8 of the notes cannot happen: the data residues are multiplied by exact zeros).
+The plane fit is :func:`edge.depth.normals.local_plane_fit`, the same one the exact path
+uses, fed float32: 1/Z = alpha*dx + beta*dy + gamma in window-local pixel offsets. Where the
+window is full its normal matrix is constant and diagonal (three data sums give the normal);
+windows cut by holes or the border (~6 % of pixels at 7x7 on the bench scene) are gathered
+and solved with the closed-form adjugate of the 3x3 normal matrix, whose entries are sums of
+small integers (exact in float32). Sums over an empty window are direct sums of zeros, so
+exactly 0: the normal is (0, 0, 0) -> angle 180, as the reference's "empty window is NaN"
+rule (pitfall 8 of the notes cannot happen).
 
 Where it differs from the exact (float64) path: the data sums (1/Z weighted by 1, dx, dy)
 are float32, about 1e-7 relative. The angle differs by well under 0.1 degree on
