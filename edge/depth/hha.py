@@ -11,6 +11,10 @@ Three steps, each a pure function:
    - ``ha``: the normalized depth and angle channels only, for when height is unknown.
 Channel order is R = disparity/depth, G = height, B = angle, as in the reference PNGs.
 
+Two numeric paths: ``gupta`` (and ``exact=True``) is float64 and reproduces the reference;
+``normalized`` and ``ha`` default to the float32 path of :mod:`edge.depth.hha_float32`,
+several times faster and within one uint8 level of the exact path.
+
 Geometry is computed in centimetres, as the reference does, so its constants and
 thresholds (the -90/-130 cm virtual floor) apply unchanged.
 """
@@ -20,11 +24,13 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Mapping
 
+import cv2
 import numpy as np
 
 from ..frame import FrameError, Intrinsics
 from .gravity import GravityEstimateError, gravity_from_normals, rotation_to_gravity
-from .normals import plane_normals_raw
+from .hha_float32 import angle_deg_f32, estimate_gravity_f32, height_cm_f32, scale_u8
+from .normals import FitInput, fit_input, plane_normals_from
 
 ENCODINGS = ("gupta", "normalized", "ha")
 ANGLE_RADIUS = 3  # 7x7 window for the angle channel
@@ -95,6 +101,11 @@ class HhaResult:
 
 def check_depth_input(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -> np.ndarray:
     """Type, shape and unit checks; returns float64 metres with invalid as NaN."""
+    return _checked_depth(depth_m, intrinsics, where).astype(np.float64, copy=False)
+
+
+def _checked_depth(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -> np.ndarray:
+    """Type, shape and unit checks; returns the array itself (float32 or float64)."""
     if not isinstance(depth_m, np.ndarray) or depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
         desc = f"{depth_m.dtype} array of shape {depth_m.shape}" if isinstance(depth_m, np.ndarray) else type(depth_m).__name__
         hint = " (integer sensor units? divide by the depth scale first)" if isinstance(depth_m, np.ndarray) and depth_m.dtype.kind in "ui" else ""
@@ -102,15 +113,14 @@ def check_depth_input(depth_m: Any, intrinsics: Intrinsics, where: str = "depth"
     if depth_m.shape != intrinsics.shape:
         raise FrameError(f"{where}: expected {intrinsics.height}x{intrinsics.width} (HxW) to match the intrinsics, "
                          f"got {depth_m.shape[0]}x{depth_m.shape[1]}")
-    d = depth_m.astype(np.float64, copy=False)
-    sample = d[::7, ::7]
+    sample = depth_m[::7, ::7]
     sample = sample[np.isfinite(sample) & (sample > 0)]
     if sample.size:
         med = float(np.median(sample))
         if med > PLAUSIBLE_MEDIAN_M:
             raise FrameError(f"{where}: implausible units: median valid depth is {med:.0f} 'metres'; "
                              f"this looks like millimetres (divide by 1000) or another unit")
-    return d
+    return depth_m
 
 
 def _normals_input(depth_m: np.ndarray, missing: np.ndarray | None):
@@ -152,10 +162,10 @@ def estimate_gravity(depth_m: np.ndarray, intrinsics: Intrinsics, *, missing: np
     return _estimate_from(z_cm, valid, intrinsics, min_normals)
 
 
-def _estimate_from(z_cm, valid, intrinsics, min_normals) -> np.ndarray:
+def _estimate_from(z_cm, valid, intrinsics, min_normals, prepared: FitInput | None = None) -> np.ndarray:
     if int(valid.sum()) < min_normals:
         raise GravityEstimateError(f"gravity: only {int(valid.sum())} valid depth pixels (need {min_normals})")
-    a, b, c = plane_normals_raw(z_cm, valid, intrinsics, GRAVITY_RADIUS)
+    a, b, c = plane_normals_from(prepared or fit_input(z_cm, valid, intrinsics), GRAVITY_RADIUS)
     norm2 = a * a
     norm2 += b * b
     norm2 += c * c
@@ -175,9 +185,10 @@ def geometry(depth_m: np.ndarray, intrinsics: Intrinsics, *, gravity=None, camer
     g = _check_gravity(gravity)
     z_cm, valid = _normals_input(d, _check_missing(missing, intrinsics.shape))
     estimated = g is None
+    prepared = fit_input(z_cm, valid, intrinsics)  # shared by both window sizes
     if g is None:
-        g = _estimate_from(z_cm, valid, intrinsics, min_gravity_normals)
-    angle = angle_with_gravity(*plane_normals_raw(z_cm, valid, intrinsics, ANGLE_RADIUS), g)
+        g = _estimate_from(z_cm, valid, intrinsics, min_gravity_normals, prepared)
+    angle = angle_with_gravity(*plane_normals_from(prepared, ANGLE_RADIUS), g)
     height = None
     floor = None
     if need_height:
@@ -211,29 +222,34 @@ def angle_with_gravity(a: np.ndarray, b: np.ndarray, c: np.ndarray, g: np.ndarra
     np.sqrt(norm2, out=norm2)
     with np.errstate(divide="ignore", invalid="ignore"):
         cos /= norm2
-    # MATLAB's max(-1, NaN) is -1: a pixel without a normal gets 180 degrees
-    np.nan_to_num(cos, copy=False, nan=-1.0)
-    np.clip(cos, -1.0, 1.0, out=cos)
+    # MATLAB's max(-1, NaN) is -1: a pixel without a normal gets 180 degrees (fmax does the same)
+    np.fmax(cos, -1.0, out=cos)
+    np.fmin(cos, 1.0, out=cos)
     return np.degrees(np.arccos(cos, out=cos), out=cos)
 
 
 def round_half_away_u8(x: np.ndarray) -> np.ndarray:
-    """MATLAB uint8(): round half away from zero, saturate to [0, 255], NaN -> 0."""
-    y = np.floor(np.abs(x) + 0.5)
-    np.copysign(y, x, out=y)
-    np.nan_to_num(y, copy=False, nan=0.0)
-    np.clip(y, 0, 255, out=y)
-    return y.astype(np.uint8)
+    """MATLAB uint8(): round half away from zero, saturate to [0, 255], NaN -> 0.
+
+    For x >= 0 that is floor(x) + (frac >= 0.5), with frac = x - floor(x) exact in floating
+    point (floor(x + 0.5) is not: 0.49999999999999994 + 0.5 rounds to 1.0). Every x < 0
+    saturates to 0 either way, so no sign handling is needed. The integral result goes
+    through one saturating cv2 pass (integers convert exactly; NaN -> 0).
+    """
+    y = np.floor(x)
+    with np.errstate(invalid="ignore"):
+        up = np.subtract(x, y) >= 0.5
+    y += up
+    np.minimum(y, 255.0, out=y)  # keeps +inf off cv2's saturate (which maps inf to 0); NaN stays NaN -> 0
+    return cv2.addWeighted(y, 1.0, y, 0.0, 0.0, dtype=cv2.CV_8U)
 
 
 def encode_gupta(geo: HhaGeometry) -> np.ndarray:
     """The reference's constants. Invalid depth has no code here: it reads as near (255)."""
-    disparity = 31000.0 / np.maximum(geo.z_cm, 100.0)
-    out = np.empty(geo.z_cm.shape + (3,), np.uint8)
-    out[..., 0] = round_half_away_u8(disparity)
-    out[..., 1] = round_half_away_u8(geo.height_cm)
-    out[..., 2] = round_half_away_u8(geo.angle_deg + 38.0)
-    return out
+    disparity = np.maximum(geo.z_cm, 100.0)
+    np.divide(31000.0, disparity, out=disparity)
+    angle = np.add(geo.angle_deg, 38.0)
+    return cv2.merge([round_half_away_u8(disparity), round_half_away_u8(geo.height_cm), round_half_away_u8(angle)])
 
 
 def _scale(x: np.ndarray, lo: float, hi: float, invert: bool = False) -> np.ndarray:
@@ -259,16 +275,24 @@ def encode_normalized(geo: HhaGeometry, ranges: HhaRanges, channels: str = "hha"
 def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
                 camera_height: float | None = None, ranges: HhaRanges | None = None,
                 missing: np.ndarray | None = None,
-                min_gravity_normals: int = MIN_GRAVITY_NORMALS) -> HhaResult:
+                min_gravity_normals: int = MIN_GRAVITY_NORMALS, exact: bool = False) -> HhaResult:
     """:func:`hha` with what a stage needs to know: the gravity used, whether it was estimated,
     whether the frame had no valid depth at all. Raises GravityEstimateError when gravity
-    is not given and cannot be estimated."""
+    is not given and cannot be estimated.
+
+    ``normalized`` and ``ha`` take the float32 path (:mod:`edge.depth.hha_float32`) unless
+    ``exact``; ``gupta`` is always the exact, reference-compatible float64 path."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
     if ranges is not None and not isinstance(ranges, HhaRanges):
         ranges = HhaRanges.from_dict(ranges)
-    d = check_depth_input(depth_m, intrinsics)
+    d = _checked_depth(depth_m, intrinsics)
     channels = 2 if encoding == "ha" else 3
+    if encoding != "gupta" and not exact:
+        return _compute_float32(d, intrinsics, encoding, _check_gravity(gravity), camera_height,
+                                ranges or HhaRanges(), _check_missing(missing, intrinsics.shape),
+                                min_gravity_normals)
+    d = d.astype(np.float64, copy=False)
     if not np.any(np.isfinite(d) & (d > 0)):
         return HhaResult(np.zeros(intrinsics.shape + (channels,), np.uint8), _check_gravity(gravity),
                          all_invalid=True, notes=["no valid depth"])
@@ -283,13 +307,41 @@ def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = 
 
 def hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
         camera_height: float | None = None, ranges: HhaRanges | None = None,
-        missing: np.ndarray | None = None) -> np.ndarray:
+        missing: np.ndarray | None = None, exact: bool = False) -> np.ndarray:
     """HHA (HxWx3 uint8; HxWx2 for ``ha``) of depth in metres (float32/float64, NaN invalid).
 
     gravity: unit vector in the camera frame pointing down (estimated when None);
     camera_height: metres above the ground (height = camera_height + height relative to
     the camera, instead of the reference's lowest-point rule); missing: bool mask of
-    pixels whose depth was filled in (the reference's raw == 0), excluded from normals.
+    pixels whose depth was filled in (the reference's raw == 0), excluded from normals;
+    exact: compute ``normalized`` / ``ha`` in float64 like ``gupta`` (slower; the default
+    float32 path agrees to within the tolerances of tests/test_hha_fast.py).
     """
     return compute_hha(depth_m, intrinsics, encoding=encoding, gravity=gravity, camera_height=camera_height,
-                       ranges=ranges, missing=missing).image
+                       ranges=ranges, missing=missing, exact=exact).image
+
+
+def _compute_float32(d: np.ndarray, intrinsics: Intrinsics, encoding: str, g: np.ndarray | None,
+                     camera_height: float | None, ranges: HhaRanges, missing: np.ndarray | None,
+                     min_gravity_normals: int) -> HhaResult:
+    """The network encodings in float32; no work that the given inputs make unnecessary
+    (no 21x21 normals when gravity is given, no height at all for ``ha``)."""
+    d = d.astype(np.float32, copy=False)
+    filled = (d > 0) & (d < np.inf)  # NaN compares false
+    if not filled.any():
+        channels = 2 if encoding == "ha" else 3
+        return HhaResult(np.zeros(intrinsics.shape + (channels,), np.uint8), g, all_invalid=True,
+                         notes=["no valid depth"])
+    valid = filled if missing is None else filled & ~missing
+    estimated = g is None
+    if g is None:
+        g = estimate_gravity_f32(d, valid, intrinsics, min_gravity_normals)
+    planes = [scale_u8(d, ranges.depth_min, ranges.depth_max, invert=True)]
+    if encoding == "normalized":
+        height, _ = height_cm_f32(d, intrinsics, g, camera_height, filled)
+        planes.append(scale_u8(height, ranges.height_min, ranges.height_max, unit=0.01))
+    angle_rad = angle_deg_f32(d, valid, filled, intrinsics, g, degrees=False)
+    planes.append(scale_u8(angle_rad, ranges.angle_min, ranges.angle_max, unit=180.0 / math.pi))
+    img = cv2.merge(planes)
+    img = cv2.bitwise_and(img, img, mask=valid.view(np.uint8))  # 0 = invalid depth
+    return HhaResult(img, g, gravity_estimated=estimated)
