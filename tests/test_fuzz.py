@@ -186,21 +186,24 @@ def copy_bundle(good, d):
     return dst
 
 
-BUNDLE_PATHS = [("format",), ("version",), ("model_id",), ("onnx",), ("classes",), ("classes", "names"),
-                ("classes", "palette"), ("classes", "palette", 0), ("input",), ("input", "width"), ("input", "height"),
-                ("input", "rgb"), ("input", "rgb", "name"), ("input", "rgb", "mean"), ("input", "rgb", "std"),
-                ("input", "rgb", "channels"), ("input", "depth"), ("input", "depth", "encoding"),
-                ("input", "depth", "channels"), ("input", "depth", "ranges"), ("input", "depth", "mean"),
-                ("output",), ("output", "name"), ("output", "kind")]
+BUNDLE_PATHS = [("format",), ("version",), ("model_id",), ("run",), ("onnx",), ("classes",), ("classes", "names"),
+                ("classes", "palette"), ("classes", "palette", 0), ("input_size",), ("input_size", 0),
+                ("inputs",), ("inputs", 0), ("inputs", 0, "name"), ("inputs", 0, "shape"), ("inputs", 0, "shape", 1),
+                ("inputs", 0, "normalisation"), ("inputs", 0, "normalisation", "mean"),
+                ("inputs", 0, "normalisation", "scale"), ("inputs", 1, "shape", 1), ("inputs", 1, "normalisation", "std"),
+                ("depth_encoding",), ("depth_encoding", "name"), ("depth_encoding", "ranges"),
+                ("depth_encoding", "ranges", "depth_max"), ("outputs",), ("outputs", 0), ("outputs", 0, "name"),
+                ("architecture",)]
 
 
 @FUZZ
 @given(path=st.sampled_from(BUNDLE_PATHS), value=json_value, delete=st.booleans())
 @example(path=("version",), value="one", delete=False)
-@example(path=("input",), value=[], delete=False)
-@example(path=("output",), value="logits", delete=False)
-@example(path=("input", "width"), value=float("inf"), delete=False)
-@example(path=("input", "rgb", "mean"), value=5, delete=False)
+@example(path=("inputs",), value=[], delete=False)
+@example(path=("outputs",), value="logits", delete=False)
+@example(path=("input_size", 0), value=float("inf"), delete=False)
+@example(path=("inputs", 0, "normalisation", "mean"), value=5, delete=False)
+@example(path=("depth_encoding", "ranges", "depth_max"), value="far", delete=False)
 @example(path=("classes", "palette", 0), value=None, delete=False)
 @example(path=("onnx",), value=["a"], delete=False)
 def test_fuzzed_model_json_gives_bundle_errors_only(good_bundle, path, value, delete):
@@ -233,7 +236,7 @@ def test_fuzzed_bundle_bytes_give_bundle_errors_only(good_bundle, data, raw):
 def test_cli_run_with_a_bad_bundle_exits_2_with_one_line(good_bundle, tmp_path):
     b = copy_bundle(good_bundle, tmp_path)
     (b / "model.onnx").write_bytes(b"\x08\x07garbage")
-    (b / "model.json").write_text('{"format": "arborseg-model", "version": "one"}')
+    (b / "model.json").write_text('{"format": "arborseg-model-bundle", "version": "one"}')
     p = arborseg("run", "--set", 'graph.stages=["infer"]', "--set", f'infer.bundle="{b}"', "--set", 'graph.sinks=["null"]')
     assert p.returncode == 2 and "Traceback" not in p.stderr and p.stderr.count("\n") == 1, p.stderr
     assert p.stderr.startswith(f"arborseg: error: infer: {b}/model.json: ")

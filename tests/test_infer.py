@@ -88,10 +88,21 @@ def test_bundle_errors(tmp_path):
         load_bundle(tmp_path / "empty")
     make_bundle(tmp_path / "m")
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
-    bad = dict(meta)
-    del bad["input"]["depth"]["ranges"]
+    bad = json.loads(json.dumps(meta))
+    del bad["depth_encoding"]["ranges"]
     (tmp_path / "m" / "model.json").write_text(json.dumps(bad))
-    with pytest.raises(BundleError, match="input.depth.ranges: the 'normalized' encoding needs its training ranges"):
+    with pytest.raises(BundleError, match="depth_encoding.ranges: the 'hha' encoding needs its training ranges"):
+        load_bundle(tmp_path / "m")
+    bad = json.loads(json.dumps(meta))
+    bad["depth_encoding"]["name"] = "standin_hha"
+    (tmp_path / "m" / "model.json").write_text(json.dumps(bad))
+    with pytest.raises(BundleError, match="depth_encoding.name: 'standin_hha' is not an encoding this runtime computes"):
+        load_bundle(tmp_path / "m")
+    bad = json.loads(json.dumps(meta))
+    bad["inputs"][1]["shape"] = [1, 2, 24, 32]
+    bad["inputs"][1]["normalisation"].update(mean=[0, 0], std=[1, 1])
+    (tmp_path / "m" / "model.json").write_text(json.dumps(bad))
+    with pytest.raises(BundleError, match="input 'depth' has 2 channels, encoding 'hha' has 3"):
         load_bundle(tmp_path / "m")
     (tmp_path / "m" / "model.json").write_text("{not json")
     with pytest.raises(BundleError, match="model.json: not valid JSON"):
@@ -108,13 +119,15 @@ def test_corrupt_onnx_fails_at_open(tmp_path):
 def test_onnx_inputs_must_match_model_json(tmp_path):
     make_bundle(tmp_path / "m", rgb_name="image")
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
-    meta["input"]["rgb"]["name"] = "rgb"
+    meta["inputs"][0]["name"] = "rgb"
     (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
     with pytest.raises(BundleError, match=r"has inputs \['depth', 'image'\], but model.json expects an input 'rgb'"):
         open_stage(tmp_path / "m")
     make_bundle(tmp_path / "s", width=32, height=24)
     meta = json.loads((tmp_path / "s" / "model.json").read_text())
-    meta["input"]["width"] = 40
+    meta["input_size"] = [40, 24]
+    for d in meta["inputs"]:
+        d["shape"][3] = 40
     (tmp_path / "s" / "model.json").write_text(json.dumps(meta))
     with pytest.raises(BundleError, match=r"input 'rgb' has shape \[1, 3, 24, 32\], but model.json says \[1, 3, 24, 40\]"):
         open_stage(tmp_path / "s")
@@ -177,3 +190,31 @@ def test_quality_figures_from_counters():
 
     q = quality({"infer": {"counters": {"pred_px_leaf": 30, "pred_px_sky": 70, "gt_tree_px": 40, "gt_tree_correct": 30}}})
     assert q == {"class_fractions": {"leaf": 0.3, "sky": 0.7}, "tree_accuracy": 0.75}
+
+
+def test_hha_stage_must_match_the_bundle(tmp_path):
+    make_bundle(tmp_path / "m")
+    base = f'[graph]\nsource = "scene"\nstages = ["hha", "infer"]\nsinks = ["null"]\n[infer]\nbundle = "{tmp_path / "m"}"\n'
+    load_config(text=base)  # defaults agree with the bundle: normalized, default ranges
+    with pytest.raises(ConfigError, match=r"^infer: hha.encoding is 'ha', but .*model.json wants depth encoding 'normalized'"):
+        load_config(text=base + "[hha]\nencoding = 'ha'\n")
+    with pytest.raises(ConfigError, match=r"^infer: hha ranges .*'depth_max': 12.0.* differ from the training ranges"):
+        load_config(text=base + "[hha]\ndepth_max = 12.0\n")
+    load_config(text=base + f'[hha]\ndepth_max = 12.0\nbundle = "{tmp_path / "m"}"\n')  # the bundle's win
+
+
+def test_hha_stage_reads_encoding_and_ranges_from_the_bundle(tmp_path, frame_factory):
+    from edge.depth.hha import HhaRanges, hha
+    from edge.stages.hha import HhaConfig, HhaStage
+
+    make_bundle(tmp_path / "m", depth_channels=2, encoding="ha")
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    meta["depth_encoding"]["ranges"]["depth_max"] = 9.0
+    (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
+    st = HhaStage(HhaConfig(bundle=str(tmp_path / "m")))
+    st.open(StageContext("hha"))
+    f = frame_factory(3)
+    out = st.process(f)
+    want = hha(f.depth, f.intrinsics, encoding="ha", gravity=f.gravity, camera_height=f.camera_height,
+               ranges=HhaRanges(depth_max=9.0))
+    assert out.hha.shape == (48, 64, 2) and np.array_equal(out.hha, want)

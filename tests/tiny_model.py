@@ -33,16 +33,22 @@ def make_bundle(path, width=32, height=24, depth_channels=3, encoding="normalize
     model.ir_version = 8
     path.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(path / "model.onnx"))
+    enc_name = {"normalized": "hha", "ha": "ha", "gupta": "gupta"}.get(encoding, encoding)
     meta = {
-        "format": "arborseg-model", "version": 1, "model_id": f"tiny-{seed}", "architecture": "tiny-linear",
-        "classes": classes.to_dict(),
-        "input": {"width": width, "height": height, "rgb": {"name": rgb_name, "mean": MEAN, "std": STD}},
-        "output": {"name": "logits", "kind": "logits"},
+        "format": "arborseg-model-bundle", "version": 1, "run": f"tiny-{seed}",
+        "architecture": {"arch": "tiny-linear"}, "classes": classes.to_dict(),
+        "input_size": [width, height],
+        "inputs": [{"name": rgb_name, "shape": [1, 3, height, width], "dtype": "float32",
+                    "normalisation": {"scale": 1 / 255, "mean": MEAN, "std": STD}}],
+        "outputs": [{"name": "logits", "shape": [1, k, height, width], "dtype": "float32"}],
     }
     if depth_channels:
-        meta["input"]["depth"] = {"name": "depth", "encoding": encoding, "channels": depth_channels,
-                                  "mean": [0.0] * depth_channels, "std": [1.0] * depth_channels,
-                                  "ranges": {"depth_min": 0.5, "depth_max": 8.0}}
+        meta["inputs"].append({"name": "depth", "shape": [1, depth_channels, height, width], "dtype": "float32",
+                               "normalisation": {"scale": 1 / 255, "mean": [0.0] * depth_channels,
+                                                 "std": [1.0] * depth_channels}})
+        meta["depth_encoding"] = {"name": enc_name, "channels": depth_channels,
+                                  "ranges": {"depth_min": 0.5, "depth_max": 20.0, "height_min": -1.0,
+                                             "height_max": 25.0, "angle_min": 0.0, "angle_max": 180.0}}
     (path / "model.json").write_text(json.dumps(meta))
     return w_rgb, w_d
 

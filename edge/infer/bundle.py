@@ -13,9 +13,10 @@ from typing import Any
 
 from ..classes import ClassTable, table_from_dict
 
-BUNDLE_FORMAT = "arborseg-model"
+BUNDLE_FORMAT = "arborseg-model-bundle"
 BUNDLE_VERSION = 1
-DEPTH_ENCODINGS = ("normalized", "ha", "gupta")
+# depth_encoding.name in model.json (the training side's names) -> encoding of edge.depth.hha
+DEPTH_ENCODINGS = {"hha": "normalized", "normalized": "normalized", "ha": "ha", "gupta": "gupta"}
 
 
 class BundleError(ValueError):
@@ -28,6 +29,7 @@ class InputSpec:
     channels: int
     mean: tuple[float, ...]
     std: tuple[float, ...]
+    scale: float = 1 / 255  # x * scale - mean, then / std; x is the uint8 image or encoding
 
 
 @dataclass
@@ -52,23 +54,39 @@ class ModelBundle:
         return self.path / self.meta.get("onnx", "model.onnx")
 
 
-def _req(d: dict, key: str, where: str):
+def _req(d, key: str, where: str):
+    if not isinstance(d, dict):
+        raise BundleError(f"{where}: expected an object with '{key}', got {type(d).__name__}")
     if key not in d:
         raise BundleError(f"{where}: missing key '{key}'")
     return d[key]
 
 
-def _input_spec(d: dict, where: str, channels_default: int) -> InputSpec:
-    ch = int(d.get("channels", channels_default))
-    mean = tuple(float(x) for x in d.get("mean", [0.0] * ch))
-    std = tuple(float(x) for x in d.get("std", [1.0] * ch))
-    if len(mean) != ch or len(std) != ch or any(s == 0 for s in std):
-        raise BundleError(f"{where}: mean and std need {ch} values each (std non-zero), got mean {list(mean)} std {list(std)}")
-    return InputSpec(name=str(_req(d, "name", where)), channels=ch, mean=mean, std=std)
+def _input_spec(d: dict, where: str) -> InputSpec:
+    if not isinstance(d, dict):
+        raise BundleError(f"{where}: expected an object")
+    name = str(_req(d, "name", where))
+    shape = _req(d, "shape", where)
+    if not (isinstance(shape, list) and len(shape) == 4 and all(isinstance(x, int) for x in shape)):
+        raise BundleError(f"{where}: shape: expected [1, C, H, W], got {shape!r}")
+    ch = shape[1]
+    norm = d.get("normalisation", {})
+    if not isinstance(norm, dict):
+        raise BundleError(f"{where}: normalisation: expected an object")
+    try:
+        mean = tuple(float(x) for x in norm.get("mean", [0.0] * ch))
+        std = tuple(float(x) for x in norm.get("std", [1.0] * ch))
+        scale = float(norm.get("scale", 1 / 255))
+    except (TypeError, ValueError):
+        raise BundleError(f"{where}: normalisation: mean, std and scale must be numbers") from None
+    if len(mean) != ch or len(std) != ch or any(x == 0 for x in std):
+        raise BundleError(f"{where}: normalisation needs {ch} mean and std values (std non-zero), "
+                          f"got mean {list(mean)} std {list(std)}")
+    return InputSpec(name=name, channels=ch, mean=mean, std=std, scale=scale)
 
 
 def load_bundle(path: str | Path) -> ModelBundle:
-    """Read and validate model.json (not the ONNX graph; see check_onnx_io)."""
+    """Read and validate model.json (docs/model-bundle.md); the ONNX graph is checked by check_onnx_io."""
     p = Path(path)
     if p.is_file() and p.name == "model.json":
         p = p.parent
@@ -83,49 +101,76 @@ def load_bundle(path: str | Path) -> ModelBundle:
         raise BundleError(f"{mj}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
         raise BundleError(f"{mj}: expected a JSON object")
-    try:
-        return _parse_meta(p, meta, str(mj))
-    except BundleError:
-        raise
-    except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
-        # a value of the wrong JSON type somewhere (a string for a number, a list for an object)
-        raise BundleError(f"{mj}: malformed model.json ({type(exc).__name__}: {exc})") from None
-
-
-def _parse_meta(p: Path, meta: dict, where: str) -> ModelBundle:
+    where = str(mj)
     if meta.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{where}: format is {meta.get('format')!r}, expected {BUNDLE_FORMAT!r}")
-    if int(meta.get("version", 0)) > BUNDLE_VERSION:
-        raise BundleError(f"{where}: bundle version {meta.get('version')} is newer than this runtime reads ({BUNDLE_VERSION})")
+    try:
+        version = int(meta.get("version", 0))
+    except (TypeError, ValueError):
+        raise BundleError(f"{where}: version: expected an integer, got {meta.get('version')!r}") from None
+    if version > BUNDLE_VERSION:
+        raise BundleError(f"{where}: bundle version {version} is newer than this runtime reads ({BUNDLE_VERSION})")
     try:
         classes = table_from_dict(_req(meta, "classes", where))
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise BundleError(f"{where}: classes: malformed class table ({exc})") from None
-    inp = _req(meta, "input", where)
-    if not isinstance(inp, dict):
-        raise BundleError(f"{where}: input: expected an object")
-    width, height = int(_req(inp, "width", f"{where}: input")), int(_req(inp, "height", f"{where}: input"))
+    size = _req(meta, "input_size", where)
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(x, int) for x in size)):
+        raise BundleError(f"{where}: input_size: expected [W, H], got {size!r}")
+    width, height = size
     if width < 8 or height < 8:
-        raise BundleError(f"{where}: input: size {width}x{height} is too small")
-    rgb = _input_spec(_req(inp, "rgb", f"{where}: input"), f"{where}: input.rgb", 3)
-    depth = enc = ranges = None
-    if inp.get("depth") is not None:
-        d = inp["depth"]
-        enc = str(_req(d, "encoding", f"{where}: input.depth"))
-        if enc not in DEPTH_ENCODINGS:
-            raise BundleError(f"{where}: input.depth.encoding: {enc!r} unknown (expected one of {', '.join(DEPTH_ENCODINGS)})")
-        depth = _input_spec(d, f"{where}: input.depth", 2 if enc == "ha" else 3)
-        ranges = d.get("ranges")
+        raise BundleError(f"{where}: input_size: {width}x{height} is too small")
+    inputs = _req(meta, "inputs", where)
+    if not isinstance(inputs, list) or not inputs:
+        raise BundleError(f"{where}: inputs: expected a list of input tensors")
+    specs = {}
+    for k, d in enumerate(inputs):
+        spec = _input_spec(d, f"{where}: inputs[{k}]")
+        specs[spec.name] = spec
+    if "rgb" not in specs:
+        raise BundleError(f"{where}: inputs: no input named 'rgb' (got {sorted(specs)})")
+    rgb = specs["rgb"]
+    depth = next((s for n, s in specs.items() if n != "rgb"), None)
+    for name, s in specs.items():
+        shape = next(d["shape"] for d in inputs if d.get("name") == name)
+        if shape[2:] != [height, width]:
+            raise BundleError(f"{where}: inputs '{name}' has shape {shape}, input_size says {width}x{height}")
+    enc = ranges = None
+    if depth is not None:
+        de = _req(meta, "depth_encoding", where)
+        if not isinstance(de, dict):
+            raise BundleError(f"{where}: depth_encoding: expected an object")
+        name = de.get("name")
+        if name not in DEPTH_ENCODINGS:
+            raise BundleError(f"{where}: depth_encoding.name: {name!r} is not an encoding this runtime computes "
+                              f"(expected one of {', '.join(DEPTH_ENCODINGS)})")
+        enc = DEPTH_ENCODINGS[name]
+        ranges = de.get("ranges")
         if enc != "gupta" and not isinstance(ranges, dict):
-            raise BundleError(f"{where}: input.depth.ranges: the '{enc}' encoding needs its training ranges")
-    out = _req(meta, "output", where)
-    kind = str(out.get("kind", "logits"))
-    if kind not in ("logits", "labels"):
-        raise BundleError(f"{where}: output.kind: expected 'logits' or 'labels', got {kind!r}")
+            raise BundleError(f"{where}: depth_encoding.ranges: the '{name}' encoding needs its training ranges")
+        if isinstance(ranges, dict):
+            from ..depth.hha import HhaRanges
+
+            try:
+                HhaRanges.from_dict(ranges)
+            except (ValueError, TypeError) as exc:
+                raise BundleError(f"{where}: depth_encoding.ranges: {exc}") from None
+        want_ch = 2 if enc == "ha" else 3
+        if depth.channels != want_ch:
+            raise BundleError(f"{where}: input '{depth.name}' has {depth.channels} channels, encoding '{name}' has {want_ch}")
+    outputs = _req(meta, "outputs", where)
+    if not isinstance(outputs, list) or not outputs or not isinstance(outputs[0], dict) or "name" not in outputs[0]:
+        raise BundleError(f"{where}: outputs: expected a list with the logits tensor")
+    if not isinstance(meta.get("onnx", "model.onnx"), str):
+        raise BundleError(f"{where}: onnx: expected a file name, got {meta.get('onnx')!r}")
+    out = outputs[0]
+    kind = str(out.get("kind", "labels" if out["name"] == "labels" else "logits"))
+    arch = meta.get("architecture", {})
+    arch_name = str(arch.get("arch", "?")) if isinstance(arch, dict) else str(arch)
+    model_id = str(meta.get("model_id") or meta.get("run") or p.name)
     bundle = ModelBundle(
-        path=p, meta=meta, model_id=str(meta.get("model_id", p.name)), architecture=str(meta.get("architecture", "?")),
-        classes=classes, width=width, height=height, rgb=rgb, depth=depth, depth_encoding=enc, depth_ranges=ranges,
-        output_name=str(_req(out, "name", f"{where}: output")), output_kind=kind,
+        path=p, meta=meta, model_id=model_id, architecture=arch_name, classes=classes, width=width, height=height,
+        rgb=rgb, depth=depth, depth_encoding=enc, depth_ranges=ranges, output_name=str(out["name"]), output_kind=kind,
     )
     if not bundle.onnx_path.exists():
         raise BundleError(f"{bundle.onnx_path}: missing file (model.json names it)")

@@ -5,8 +5,9 @@ import cv2
 import numpy as np
 
 
-def to_input(img: np.ndarray, width: int, height: int, mean, std, *, nearest: bool = False) -> np.ndarray:
-    """uint8 HxWxC image -> float32 [1, C, height, width], (x/255 - mean) / std per channel.
+def to_input(img: np.ndarray, width: int, height: int, mean, std, *, nearest: bool = False,
+             scale: float = 1 / 255) -> np.ndarray:
+    """uint8 HxWxC image -> float32 [1, C, height, width], (x * scale - mean) / std per channel.
 
     Colour is resized with area averaging; depth encodings with nearest neighbour, since
     averaging across a depth edge (or into the invalid code 0) invents surfaces.
@@ -19,9 +20,9 @@ def to_input(img: np.ndarray, width: int, height: int, mean, std, *, nearest: bo
         if img.ndim == 2:
             img = img[..., None]
     c = img.shape[2]
-    scale = (1.0 / (255.0 * np.asarray(std, np.float32))).reshape(1, 1, c)
+    mul = (np.float32(scale) / np.asarray(std, np.float32)).reshape(1, 1, c)
     shift = (np.asarray(mean, np.float32) / np.asarray(std, np.float32)).reshape(1, 1, c)
-    x = img.astype(np.float32) * scale - shift
+    x = img.astype(np.float32) * mul - shift
     return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
 
 

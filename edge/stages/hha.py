@@ -31,6 +31,8 @@ class HhaConfig:
     use_camera_height: bool = True
     #: JSON file with the training ranges (HhaRanges.to_dict()); empty = the defaults below
     ranges_file: str = ""
+    #: a model bundle whose depth encoding and ranges to use (then encoding/ranges here must agree or be default)
+    bundle: str = ""
     depth_min: float = 0.5
     depth_max: float = 20.0
     height_min: float = -1.0
@@ -77,6 +79,17 @@ class HhaStage:
     def open(self, ctx: StageContext) -> None:
         self.ctx = ctx
         self.rng = self.cfg.ranges()
+        self.encoding = self.cfg.encoding
+        if self.cfg.bundle:
+            # What the model was trained on, by construction: no second copy of the ranges to drift.
+            from ..infer.bundle import load_bundle
+
+            b = load_bundle(self.cfg.bundle)
+            if b.depth_encoding is None:
+                raise ValueError(f"bundle: {b.path} is an RGB-only model; it needs no hha stage")
+            self.encoding = b.depth_encoding
+            if b.depth_ranges is not None:
+                self.rng = HhaRanges.from_dict(b.depth_ranges)
         g = np.asarray(self.cfg.fallback_gravity, np.float64)
         self.last_gravity = g / np.linalg.norm(g)
 
@@ -85,7 +98,7 @@ class HhaStage:
         gravity = frame.gravity if self.cfg.gravity == "frame" else None
         height = frame.camera_height if self.cfg.use_camera_height else None
         flags = set()
-        kw = dict(encoding=self.cfg.encoding, camera_height=height, ranges=self.rng,
+        kw = dict(encoding=self.encoding, camera_height=height, ranges=self.rng,
                   min_gravity_normals=self.cfg.min_gravity_normals)
         try:
             res = compute_hha(depth, frame.intrinsics, gravity=gravity, **kw)

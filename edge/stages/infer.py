@@ -61,10 +61,20 @@ class InferenceStage:
         before = chain[: chain.index(spec.name)] if spec.name in chain else []
         hha = [pipeline.spec(n) for n in before if pipeline.spec(n).kind == "hha"]
         if b.depth is not None and hha:
-            enc = getattr(hha[-1].config, "encoding", None)
+            h = hha[-1]
+            if getattr(h.config, "bundle", ""):
+                return  # the hha stage reads encoding and ranges from a bundle itself
+            enc = getattr(h.config, "encoding", None)
             if enc is not None and enc != b.depth_encoding:
-                raise BundleError(f"{hha[-1].name}.encoding is {enc!r}, but {b.path}/model.json wants depth "
-                                  f"encoding {b.depth_encoding!r}")
+                raise BundleError(f"{h.name}.encoding is {enc!r}, but {b.path}/model.json wants depth "
+                                  f"encoding {b.depth_encoding!r} (or set {h.name}.bundle)")
+            ranges = getattr(h.config, "ranges", None)
+            if b.depth_ranges is not None and ranges is not None:
+                mine = ranges().to_dict()
+                theirs = {k: float(v) for k, v in b.depth_ranges.items()}
+                if mine != theirs:
+                    raise BundleError(f"{h.name} ranges {mine} differ from the training ranges in "
+                                      f"{b.path}/model.json {theirs} (set {h.name}.bundle to use the model's)")
 
     def open(self, ctx: StageContext) -> None:
         from ..infer.session import create_session
@@ -81,7 +91,7 @@ class InferenceStage:
 
     def process(self, frame: Frame) -> Frame:
         b = self.bundle
-        feeds = {b.rgb.name: to_input(frame.rgb, b.width, b.height, b.rgb.mean, b.rgb.std)}
+        feeds = {b.rgb.name: to_input(frame.rgb, b.width, b.height, b.rgb.mean, b.rgb.std, scale=b.rgb.scale)}
         if b.depth is not None:
             hha = frame.hha
             if hha is None:
@@ -91,7 +101,8 @@ class InferenceStage:
             if ch != b.depth.channels:
                 raise ValueError(f"frame.hha has {ch} channels, model {b.model_id} expects {b.depth.channels} "
                                  f"({b.depth_encoding})")
-            feeds[b.depth.name] = to_input(hha, b.width, b.height, b.depth.mean, b.depth.std, nearest=True)
+            feeds[b.depth.name] = to_input(hha, b.width, b.height, b.depth.mean, b.depth.std, nearest=True,
+                                           scale=b.depth.scale)
         out = self.session.run([b.output_name], feeds)[0]
         if b.output_kind == "labels":
             labels, conf = out[0].astype(np.uint8), None
