@@ -1,0 +1,186 @@
+"""One TOML file per run: [run] [data] [split] [model] [augment] [schedule].
+
+Every key has a default; an unknown section or key is an error that names it, so a typo
+cannot silently fall back to a default.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .augment import AugmentConfig
+from .data import SplitConfig
+from .depth_encoding import CHANNELS, ENCODERS, NOISES
+
+
+@dataclass
+class RunSection:
+    name: str = "run"
+    #: runs are written to OUT/NAME
+    out: str = "runs"
+    seed: int = 0
+    #: auto = cuda when available, else cpu
+    device: str = "auto"
+    #: torch intra-op threads (0 = torch's default)
+    threads: int = 0
+
+
+@dataclass
+class DataSection:
+    root: str = ""
+    width: int = 256
+    height: int = 212
+    num_classes: int = 6
+    #: depth encoding of the depth input (see training.depth_encoding); "" = the architecture's default
+    depth_encoding: str = ""
+    #: noise applied to training depth on the fly: none, kinect, standin_gaussian
+    noise: str = "none"
+    #: noise applied to the evaluation depth (table3 trains and tests on noisy depth)
+    eval_noise: str = "none"
+
+
+@dataclass
+class ModelSection:
+    arch: str = "edge_lite"
+    width_mult: float = 1.0
+    pretrained: bool = True
+
+
+@dataclass
+class ScheduleSection:
+    #: sync: the whole model at one rate; async: RGB net, depth net, then fused with 3 rates
+    mode: str = "sync"
+    epochs: int = 10
+    epochs_rgb: int = 10
+    epochs_depth: int = 10
+    epochs_fused: int = 5
+    batch_size: int = 4
+    lr: float = 0.01
+    #: fused phase of the asynchronous schedule: depth branch very small, RGB encoder small, rest larger
+    lr_depth: float = 1e-4
+    lr_rgb_encoder: float = 1e-3
+    lr_rest: float = 1e-2
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    #: median_frequency or none
+    weighting: str = "median_frequency"
+    num_workers: int = 0
+    #: stop an epoch after this many steps (0 = the whole training set)
+    max_steps_per_epoch: int = 0
+    #: validate on at most this many test frames per epoch (0 = all)
+    val_frames: int = 0
+
+
+@dataclass
+class TrainConfig:
+    run: RunSection = field(default_factory=RunSection)
+    data: DataSection = field(default_factory=DataSection)
+    split: SplitConfig = field(default_factory=SplitConfig)
+    model: ModelSection = field(default_factory=ModelSection)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    schedule: ScheduleSection = field(default_factory=ScheduleSection)
+
+    @property
+    def depth_encoding(self) -> str:
+        if self.data.depth_encoding:
+            return self.data.depth_encoding
+        return {"rgb": "", "rgbd_early": "inverse_depth", "rgb_ha": "standin_ha"}.get(self.model.arch, "standin_hha")
+
+    @property
+    def depth_channels(self) -> int:
+        return CHANNELS[self.depth_encoding] if self.depth_encoding else 0
+
+    def validate(self) -> None:
+        from .models import ARCHS, LATE_FUSION
+
+        if not self.data.root:
+            raise ValueError("data.root: missing: the dataset folder (a recording or a folder of recordings)")
+        if self.model.arch not in ARCHS:
+            raise ValueError(f"model.arch: unknown {self.model.arch!r}; choose one of {', '.join(ARCHS)}")
+        if self.data.num_classes not in (4, 6):
+            raise ValueError(f"data.num_classes: expected 6 or 4, got {self.data.num_classes}")
+        if self.data.width < 8 or self.data.height < 8:
+            raise ValueError(f"data.width: frames must be at least 8x8, got {self.data.width}x{self.data.height}")
+        if self.depth_encoding and self.depth_encoding not in ENCODERS:
+            raise ValueError(f"data.depth_encoding: unknown {self.depth_encoding!r}; choose one of {', '.join(ENCODERS)}")
+        for key in ("noise", "eval_noise"):
+            if getattr(self.data, key) not in NOISES:
+                raise ValueError(f"data.{key}: unknown {getattr(self.data, key)!r}; choose one of {', '.join(NOISES)}")
+        s = self.schedule
+        if s.mode not in ("sync", "async"):
+            raise ValueError(f"schedule.mode: expected sync or async, got {s.mode!r}")
+        if s.mode == "async" and self.model.arch not in LATE_FUSION:
+            raise ValueError(f"schedule.mode: async needs a late-fusion arch ({', '.join(LATE_FUSION)}), "
+                             f"got {self.model.arch!r}")
+        if s.weighting not in ("median_frequency", "none"):
+            raise ValueError(f"schedule.weighting: expected median_frequency or none, got {s.weighting!r}")
+        if s.batch_size < 1:
+            raise ValueError(f"schedule.batch_size: expected >= 1, got {s.batch_size}")
+        for k in ("lr", "lr_depth", "lr_rgb_encoder", "lr_rest"):
+            if getattr(s, k) < 0:
+                raise ValueError(f"schedule.{k}: must be >= 0, got {getattr(s, k)}")
+        self.augment.validate()
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _section(cls, data: dict, name: str, where: str):
+    known = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in known:
+            raise ValueError(f"{where}: {name}.{k}: unknown key; known: {', '.join(sorted(known))}")
+    return cls(**data)
+
+
+def from_dict(d: dict, where: str = "config") -> TrainConfig:
+    sections = {f.name: f.type for f in dataclasses.fields(TrainConfig)}
+    types = {"run": RunSection, "data": DataSection, "split": SplitConfig, "model": ModelSection,
+             "augment": AugmentConfig, "schedule": ScheduleSection}
+    for k in d:
+        if k not in sections:
+            raise ValueError(f"{where}: [{k}]: unknown section; known: {', '.join(sections)}")
+    cfg = TrainConfig(**{k: _section(types[k], v, k, where) for k, v in d.items()})
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    return cfg
+
+
+def load(path: str | Path) -> TrainConfig:
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    return from_dict(d, str(path))
+
+
+def to_toml(d: dict) -> str:
+    """Write the nested config dict back as TOML (flat sections of scalars and lists)."""
+    import json
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+    out = []
+    for sec, body in d.items():
+        out.append(f"[{sec}]")
+        for k, v in body.items():
+            if v is not None:
+                out.append(f"{k} = {val(v)}")
+        out.append("")
+    return "\n".join(out)

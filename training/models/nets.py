@@ -1,0 +1,99 @@
+"""The networks of the paper and the edge model, built from feature branches.
+
+Every model is called as ``model(rgb, depth)`` (depth ignored by RGB-only models) and
+returns logits at the input size. A *branch* maps an image to a feature map; a
+``BranchNet`` puts a 1x1 classifier on one branch (the RGB net, the HHA-net alone, the
+early-fusion net); ``LateFusion`` concatenates two branches' features, applies one 3x3
+conv and the classifier (the paper's Fig. 4). The asynchronous schedule trains two
+BranchNets and then copies their branches into a LateFusion.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _upsample_to(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    if x.shape[-2:] == ref.shape[-2:]:
+        return x
+    return F.interpolate(x, size=ref.shape[-2:], mode="bilinear", align_corners=False)
+
+
+def branch_encoder_parameters(branch: nn.Module):
+    """Parameters of a branch's pretrained-able encoder (empty for the HHA-net, which has none)."""
+    fn = getattr(branch, "encoder_parameters", None)
+    return list(fn()) if fn else []
+
+
+class BranchNet(nn.Module):
+    """One branch + 1x1 classifier. ``input`` says which tensor it reads: rgb, depth or rgbd."""
+
+    def __init__(self, branch: nn.Module, num_classes: int, input: str) -> None:
+        super().__init__()
+        if input not in ("rgb", "depth", "rgbd"):
+            raise ValueError(f"input: expected rgb, depth or rgbd, got {input!r}")
+        self.branch = branch
+        self.input = input
+        self.classifier = nn.Conv2d(branch.out_channels, num_classes, 1)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
+        if self.input == "rgb":
+            x = rgb
+        elif self.input == "depth":
+            x = depth
+        else:
+            x = torch.cat([rgb, depth], dim=1)
+        return _upsample_to(self.classifier(self.branch(x)), x)
+
+    def lr_groups(self) -> dict[str, list]:
+        enc = branch_encoder_parameters(self.branch)
+        ids = {id(p) for p in enc}
+        return {"encoder": enc, "rest": [p for p in self.parameters() if id(p) not in ids]}
+
+
+class LateFusion(nn.Module):
+    def __init__(self, rgb_branch: nn.Module, depth_branch: nn.Module, num_classes: int,
+                 fusion_channels: int = 64) -> None:
+        super().__init__()
+        self.rgb_branch = rgb_branch
+        self.depth_branch = depth_branch
+        cin = rgb_branch.out_channels + depth_branch.out_channels
+        self.fusion = nn.Sequential(nn.Conv2d(cin, fusion_channels, 3, padding=1, bias=False),
+                                    nn.BatchNorm2d(fusion_channels), nn.ReLU(inplace=True))
+        self.classifier = nn.Conv2d(fusion_channels, num_classes, 1)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
+        if depth is None:
+            raise ValueError("late fusion needs a depth input")
+        fr = self.rgb_branch(rgb)
+        fd = _upsample_to(self.depth_branch(depth), fr)
+        return _upsample_to(self.classifier(self.fusion(torch.cat([fr, fd], dim=1))), rgb)
+
+    def lr_groups(self) -> dict[str, list]:
+        """The asynchronous schedule's three groups: depth branch, RGB encoder, the rest."""
+        depth = list(self.depth_branch.parameters())
+        enc = branch_encoder_parameters(self.rgb_branch)
+        taken = {id(p) for p in depth + enc}
+        return {"depth": depth, "rgb_encoder": enc, "rest": [p for p in self.parameters() if id(p) not in taken]}
+
+
+class ScaledInput(nn.Module):
+    """Runs ``model`` at ``scale`` x the input size and returns logits at the input size.
+
+    The edge model is trained at 256x212; deployed at 512x424 with scale 0.5 it sees the
+    objects at the size it was trained on and costs a quarter of the full-size compute.
+    """
+
+    def __init__(self, model: nn.Module, scale: float) -> None:
+        super().__init__()
+        self.model = model
+        self.scale = float(scale)
+
+    def forward(self, rgb, depth=None):
+        if self.scale == 1.0:
+            return self.model(rgb, depth)
+        size = [max(1, int(round(s * self.scale))) for s in rgb.shape[-2:]]
+        r = F.interpolate(rgb, size=size, mode="bilinear", align_corners=False)
+        d = F.interpolate(depth, size=size, mode="nearest") if depth is not None else None
+        return F.interpolate(self.model(r, d), size=rgb.shape[-2:], mode="bilinear", align_corners=False)
