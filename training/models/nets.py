@@ -93,7 +93,7 @@ class ScaledInput(nn.Module):
     def forward(self, rgb, depth=None):
         if self.scale == 1.0:
             return self.model(rgb, depth)
-        size = [max(1, int(round(s * self.scale))) for s in rgb.shape[-2:]]
+        size = [max(1, int(round(int(s) * self.scale))) for s in rgb.shape[-2:]]
         r = F.interpolate(rgb, size=size, mode="bilinear", align_corners=False)
         d = F.interpolate(depth, size=size, mode="nearest") if depth is not None else None
         return F.interpolate(self.model(r, d), size=rgb.shape[-2:], mode="bilinear", align_corners=False)

@@ -1,0 +1,190 @@
+"""CLI verbs of the training package: `arborseg train`, `arborseg eval`, `arborseg export`.
+
+Each register_* adds its parser to the arborseg subparsers; torch and the training
+modules are imported only inside the verb functions, so `arborseg --help` stays light.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _parse_set(items: list[str]) -> dict:
+    """--set section.key=value (value parsed as TOML, else taken as a string)."""
+    import tomllib
+
+    out: dict = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or "." not in key:
+            raise ValueError(f"--set: expected section.key=value, got {item!r}")
+        sec, k = key.split(".", 1)
+        try:
+            val = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            val = raw
+        out.setdefault(sec, {})[k] = val
+    return out
+
+
+def _fail(msg: str) -> int:
+    print(f"arborseg: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def register_train(sub) -> None:
+    p = sub.add_parser("train", help="train a model from a TOML config, or run an experiment grid",
+                       description="arborseg train CONFIG.toml [--resume]   |   "
+                                   "arborseg train experiment table2|table3|species --scale smoke|cpu|paper --data DIR",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("config", help="run config (TOML), or the word 'experiment'")
+    p.add_argument("experiment", nargs="?", help="with 'experiment': table2, table3 or species")
+    p.add_argument("--resume", action="store_true", help="continue an existing run directory from its checkpoints")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config key (repeatable), e.g. --set schedule.epochs=3")
+    p.add_argument("--scale", default="smoke", help="experiment scale: smoke, cpu or paper")
+    p.add_argument("--data", help="experiment dataset (a recording or folder of recordings); 'toy' makes a tiny "
+                                  "analytic one")
+    p.add_argument("--out", help="experiment output folder (default runs/experiment-NAME-SCALE)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--only", type=int, default=0, help="experiment: run only the first N cells")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_train)
+
+
+def _train(args) -> int:
+    if args.config == "experiment":
+        return _experiment(args)
+    from . import config as config_mod
+
+    try:
+        cfg = config_mod.load(args.config)
+        if args.set:
+            merged = cfg.to_dict()
+            for sec, kv in _parse_set(args.set).items():
+                merged.setdefault(sec, {}).update(kv)
+            cfg = config_mod.from_dict(merged, f"{args.config} with --set")
+    except ValueError as exc:
+        return _fail(str(exc))
+    run_dir = Path(cfg.run.out) / cfg.run.name
+    if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()) and not args.resume:
+        return _fail(f"{run_dir}: run directory already holds checkpoints; pass --resume to continue it "
+                     f"or choose another run.name")
+    from .train import Trainer
+
+    try:
+        result = Trainer(cfg, run_dir, progress=not args.no_progress).run()
+    except ValueError as exc:
+        return _fail(str(exc))
+    final = result["final"] or {}
+    print(json.dumps({"run_dir": result["run_dir"], "total_accuracy_tree": final.get("total_accuracy_tree"),
+                      "miou": final.get("miou")}))
+    return 0
+
+
+def standin_encodings() -> tuple[dict, str]:
+    """Real HHA / Kinect noise when edge.depth has them, else the stand-ins (recorded in results)."""
+    import importlib.util
+
+    def have(mod: str) -> bool:
+        try:
+            return importlib.util.find_spec(mod) is not None
+        except ImportError:
+            return False
+
+    enc = {} if have("edge.depth.hha") else {"hha": "standin_hha", "ha": "standin_ha"}
+    noise = "kinect" if have("edge.depth.kinect_noise") else "standin_gaussian"
+    return enc, noise
+
+
+def _experiment(args) -> int:
+    if not args.experiment:
+        return _fail("train experiment: name the experiment: table2, table3 or species")
+    from .experiments import SCALES, run_experiment
+
+    if args.scale not in SCALES:
+        return _fail(f"--scale: unknown {args.scale!r}; choose one of {', '.join(SCALES)}")
+    out = Path(args.out or f"runs/experiment-{args.experiment}-{args.scale}")
+    data = args.data
+    if data is None:
+        return _fail("--data: the dataset to train on (e.g. /work/data/sim-v1), or 'toy'")
+    if data == "toy":
+        from .toydata import make_toy_dataset
+
+        data = str(out / "toy-data")
+        if not Path(data).exists():
+            make_toy_dataset(data, species=3, instances=2, frames=3, width=48, height=40)
+    enc, noise = standin_encodings()
+    if enc:
+        print("note: edge.depth.hha is not installed; using the stand-in HHA/HA encodings", file=sys.stderr)
+    try:
+        body = run_experiment(args.experiment, args.scale, data, out, args.seed, enc, noise,
+                              progress=not args.no_progress, only=args.only)
+    except ValueError as exc:
+        return _fail(str(exc))
+    print((out / "results.md").read_text())
+    print(json.dumps({"results": str(out / "results.json"), "runs": len(body["runs"]), "seconds": body["seconds"]}))
+    return 0
+
+
+def register_eval(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a trained run: accuracy, IoU, boundary F1, thin recall, species")
+    p.add_argument("run", help="run directory (holds model.pt and config.toml)")
+    p.add_argument("--data", help="evaluate on this dataset instead of the run's own")
+    p.add_argument("--split", default="test", help="test (default), train or all")
+    p.add_argument("--noise", help="depth noise for the evaluation (default: the run's data.eval_noise)")
+    p.add_argument("--limit", type=int, default=0, help="at most N frames")
+    p.add_argument("--json", action="store_true", help="print the full report as one JSON object")
+    p.add_argument("--out", help="write the report here (default RUN/eval.json)")
+    p.set_defaults(func=_eval)
+
+
+def _eval(args) -> int:
+    from .evaluate import evaluate, markdown, write
+
+    try:
+        rep = evaluate(args.run, args.data, args.split, args.noise, limit=args.limit, progress=not args.json)
+    except ValueError as exc:
+        return _fail(str(exc))
+    write(rep, Path(args.out) if args.out else Path(args.run) / "eval.json")
+    print(json.dumps(rep) if args.json else markdown(rep))
+    return 0
+
+
+def register_export(sub) -> None:
+    p = sub.add_parser("export", help="export a run as a model bundle: model.onnx + model.json")
+    p.add_argument("run", help="run directory (holds model.pt)")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--size", help="input size WxH of the bundle (default: the training size); the network runs "
+                                  "at its training resolution inside the graph")
+    p.add_argument("--keep-scale", action="store_true", help="run the network at --size itself")
+    p.add_argument("--int8", action="store_true", help="also write model.int8.onnx (static, calibrated on the "
+                                                       "run's frames) and report accuracy delta and speed")
+    p.add_argument("--bench", type=int, default=0, metavar="N", help="time N onnxruntime runs (2 threads)")
+    p.set_defaults(func=_export)
+
+
+def _export(args) -> int:
+    from .export import export
+
+    try:
+        size = None
+        if args.size:
+            w, h = (int(x) for x in args.size.lower().split("x"))
+            size = (w, h)
+    except ValueError:
+        return _fail(f"--size: expected WxH such as 512x424, got {args.size!r}")
+    try:
+        b = export(args.run, args.out, size, args.keep_scale, args.int8, args.bench)
+    except ValueError as exc:
+        return _fail(str(exc))
+    summary = {"bundle": args.out, "parity": b["parity"], "input_size": b["input_size"]}
+    for k in ("speed", "int8"):
+        if k in b:
+            summary[k] = b[k]
+    print(json.dumps(summary))
+    if b["parity"]["label_agreement"] < 0.999:
+        return _fail(f"parity: torch and onnxruntime labels agree on only {b['parity']['label_agreement']:.4%}")
+    return 0

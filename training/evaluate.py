@@ -1,0 +1,76 @@
+"""Evaluate a trained run (or any model.pt) on a dataset: the metrics of training.metrics."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from . import config as config_mod
+from .data import SampleConfig, index_frames, split
+from .dataset import SegDataset
+from .depth_encoding import depth_encoder, depth_noise
+from .metrics import Evaluator
+from .train import load_model
+
+
+def evaluate(run_dir: str | Path, data: str | None = None, which: str = "test", noise: str | None = None,
+             batch_size: int = 4, limit: int = 0, encoder=None, progress: bool = False) -> dict:
+    run_dir = Path(run_dir)
+    cfg = config_mod.load(run_dir / "config.toml")
+    model, meta = load_model(run_dir)
+    refs, readers = index_frames(data or cfg.data.root)
+    if which not in ("test", "train", "all"):
+        raise ValueError(f"--split: expected test, train or all, got {which!r}")
+    if which == "all":
+        chosen = refs
+    else:
+        tr, te = split(refs, cfg.split)
+        chosen = te if which == "test" else tr
+    if limit:
+        chosen = chosen[:limit]
+    if not chosen:
+        raise ValueError(f"{data or cfg.data.root}: the {which} split holds no labelled frames")
+    enc_name = meta["depth_encoding"]["name"]
+    enc = encoder if encoder is not None else (depth_encoder(enc_name) if enc_name else None)
+    noise_name = noise if noise is not None else cfg.data.eval_noise
+    ds = SegDataset(chosen, readers, SampleConfig(cfg.data.width, cfg.data.height, cfg.data.num_classes), enc,
+                    depth_noise(noise_name), meta["normalisation"], None, cfg.run.seed)
+    train_species = set(meta["training_data"]["train"]["species"])
+    ev = Evaluator(list(meta["classes"]["names"]))
+    from tqdm import tqdm
+
+    with torch.no_grad():
+        for batch in tqdm(DataLoader(ds, batch_size), desc="eval", disable=not progress, unit="batch"):
+            pred = model(batch["rgb"], batch["depth"]).argmax(1).numpy().astype(np.uint8)
+            for k, i in enumerate(batch["index"].tolist()):
+                group = "in_species" if chosen[i].species in train_species else "out_of_species"
+                ev.add(batch["labels"][k].numpy().astype(np.uint8), pred[k], group)
+    rep = ev.report()
+    rep.update({"run": meta["run"], "data": str(data or cfg.data.root), "split": which, "noise": noise_name})
+    return rep
+
+
+def markdown(rep: dict) -> str:
+    names = list(rep["recall"])
+    fmt = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
+    lines = [f"run `{rep['run']}` on {rep['data']} ({rep['split']} split, {rep['images']} images, noise {rep['noise']})",
+             "", "| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for key, label in (("recall", "accuracy (recall)"), ("iou", "IoU"), ("boundary_f1", "boundary F1")):
+        lines.append(f"| {label} | " + " | ".join(fmt(rep[key][n]) for n in names) + " |")
+    lines += ["", f"total accuracy (tree classes, paper): {fmt(rep['total_accuracy_tree'])}; "
+              f"mIoU {fmt(rep['miou'])}; pixel accuracy {fmt(rep['pixel_accuracy'])}"]
+    if rep.get("thin_recall"):
+        t = rep["thin_recall"]
+        bins = ", ".join(f"{lo}-{hi if hi is not None else 'inf'} px: {fmt(r)}" for (lo, hi), r in
+                         zip(t["bins_px"], t["recall"]))
+        lines.append(f"{t['class']} recall by half-width: {bins}")
+    for g, s in rep["groups"].items():
+        lines.append(f"{g}: total accuracy {fmt(s['total_accuracy_tree'])}, mIoU {fmt(s['miou'])}")
+    return "\n".join(lines)
+
+
+def write(rep: dict, path: Path) -> None:
+    path.write_text(json.dumps(rep, indent=1))

@@ -1,0 +1,198 @@
+"""The paper's experiments as run grids: table2, table3 and species (Fig. 5).
+
+Each grid is a list of run configs; every run is an ordinary training run in
+OUT/runs/NAME (resumable: a finished run is not trained again), evaluated on its test
+split. Results: OUT/results.json and OUT/results.md (the paper's layout).
+
+Scales: smoke = seconds (tests); cpu = a few hours on 2 cores at 128x106 with a 1/4-width
+SegNet and a frame subset; paper = the full protocol (256x212, full width, all frames,
+more epochs) for a GPU machine.
+"""
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import random
+import time
+from pathlib import Path
+
+from .depth_encoding import CHANNELS
+
+# (paper row name, arch, schedule)
+TABLE2_ROWS = (("RGB", "rgb", "sync"), ("RGB-D", "rgbd_early", "sync"), ("RGB-HHA", "rgb_hha", "sync"),
+               ("RGB-HA", "rgb_ha", "sync"), ("RGB-HHA-a", "rgb_hha", "async"), ("RGB-HA-a", "rgb_ha", "async"))
+EDGE_ROW = ("Edge-Lite-a (ours)", "edge_lite", "async")
+TABLE3_ROWS = (("RGB-HHA", "rgb_hha", "sync"), ("RGB-HHA-a", "rgb_hha", "async"))
+
+SCALES = {
+    "smoke": {"data": {"width": 48, "height": 40}, "model": {"width_mult": 0.125},
+              "split": {"max_per_instance": 2},
+              "schedule": {"epochs": 1, "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 1, "batch_size": 2,
+                           "max_steps_per_epoch": 2, "val_frames": 4},
+              "species_k": (1, 2), "combos": 1},
+    "cpu": {"data": {"width": 128, "height": 106}, "model": {"width_mult": 0.25},
+            "split": {"max_per_instance": 24},
+            "schedule": {"epochs": 6, "epochs_rgb": 4, "epochs_depth": 4, "epochs_fused": 2, "batch_size": 4,
+                         "lr": 0.02, "lr_rest": 0.02, "lr_rgb_encoder": 0.002, "lr_depth": 0.0002, "val_frames": 60},
+            "species_k": (1, 2, 3, 4, 5), "combos": 3},
+    "paper": {"data": {"width": 256, "height": 212}, "model": {"width_mult": 1.0},
+              "split": {},
+              "schedule": {"epochs": 40, "epochs_rgb": 30, "epochs_depth": 30, "epochs_fused": 10, "batch_size": 8,
+                           "num_workers": 4},
+              "species_k": (1, 2, 3, 4, 5), "combos": 3},
+}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict):
+            out[k] = _merge(out.get(k, {}), v)
+        else:
+            out[k] = v
+    return out
+
+
+def _run_cfg(name: str, arch: str, mode: str, classes: int, weighting: str, scale: dict, data: str, out: Path,
+             seed: int, **over) -> dict:
+    enc = {"rgb": "", "rgbd_early": "inverse_depth", "rgb_ha": "ha", "rgb_hha": "hha", "edge_lite": "hha"}[arch]
+    d = {"run": {"name": name, "out": str(out / "runs"), "seed": seed},
+         "data": {"root": data, "num_classes": classes, "depth_encoding": enc},
+         "model": {"arch": arch}, "schedule": {"mode": mode, "weighting": weighting}}
+    d = _merge(d, {k: v for k, v in scale.items() if k in ("data", "model", "split", "schedule")})
+    return _merge(d, over)
+
+
+def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, species: list[str] | None = None,
+         encodings: dict | None = None, noise: str = "kinect") -> list[dict]:
+    """The run configs of an experiment (each with an extra '_key' describing its cell)."""
+    if name not in ("table2", "table3", "species"):
+        raise ValueError(f"experiment: unknown {name!r}; choose table2, table3 or species")
+    if scale_name not in SCALES:
+        raise ValueError(f"--scale: unknown {scale_name!r}; choose one of {', '.join(SCALES)}")
+    scale = SCALES[scale_name]
+    runs = []
+
+    def add(cfg: dict, key: dict) -> None:
+        if encodings:  # replace the real HHA/HA by the configured stand-ins (before edge.depth.hha lands)
+            enc = cfg["data"]["depth_encoding"]
+            cfg["data"]["depth_encoding"] = encodings.get(enc, enc)
+        cfg["_key"] = key
+        runs.append(cfg)
+
+    if name in ("table2", "table3"):
+        rows = TABLE2_ROWS + (EDGE_ROW,) if name == "table2" else TABLE3_ROWS
+        for (row, arch, mode), classes, weighting in itertools.product(rows, (6, 4), ("median_frequency", "none")):
+            rn = f"{name}-{arch}-{mode}-c{classes}-{'w' if weighting != 'none' else 'nw'}"
+            over = {"data": {"noise": noise, "eval_noise": noise}} if name == "table3" else {}
+            add(_run_cfg(rn, arch, mode, classes, weighting, scale, data, out, seed, **over),
+                {"row": row, "classes": classes, "weighted": weighting != "none"})
+        return runs
+    if not species:
+        raise ValueError("experiment species: the dataset names no species")
+    rng = random.Random(seed)
+    # the paper's two best: RGB-HHA-a for 4 classes, RGB-HA-a for 6 classes
+    for arch, classes in (("rgb_hha", 4), ("rgb_ha", 6)):
+        for k in scale["species_k"]:
+            if k >= len(species):
+                continue
+            combos = set()
+            tries = 0
+            while len(combos) < scale["combos"] and tries < 100:
+                combos.add(tuple(sorted(rng.sample(species, k))))
+                tries += 1
+            for j, combo in enumerate(sorted(combos)):
+                rn = f"species-{arch}-c{classes}-k{k}-{j}"
+                add(_run_cfg(rn, arch, "async", classes, "none", scale, data, out, seed,
+                             split={"train_species": list(combo)}),
+                    {"arch": arch, "classes": classes, "k": k, "combo": list(combo)})
+    return runs
+
+
+def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed: int = 0,
+                   encodings: dict | None = None, noise: str = "kinect", progress: bool = True,
+                   only: int = 0) -> dict:
+    from .config import from_dict
+    from .data import index_frames
+    from .evaluate import evaluate
+    from .train import Trainer
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    refs, _ = index_frames(data)
+    species = sorted({r.species for r in refs})
+    runs = grid(name, scale_name, data, out, seed, species, encodings, noise)
+    if only:
+        runs = runs[:only]
+    results = []
+    t0 = time.monotonic()
+    for i, rc in enumerate(runs, 1):
+        key = rc.pop("_key")
+        cfg = from_dict(rc, f"experiment {name} run {rc['run']['name']}")
+        run_dir = Path(cfg.run.out) / cfg.run.name
+        if progress:
+            print(f"[{i}/{len(runs)}] {cfg.run.name}  ({time.monotonic() - t0:.0f} s so far)", flush=True)
+        if not (run_dir / "model.pt").exists():
+            Trainer(cfg, run_dir, progress=progress).run()
+        rep = evaluate(run_dir)
+        results.append({"key": key, "run": cfg.run.name, "metrics": {
+            k: rep[k] for k in ("recall", "iou", "miou", "total_accuracy_tree", "pixel_accuracy", "images")},
+            "groups": {g: {"total_accuracy_tree": s["total_accuracy_tree"], "miou": s["miou"]}
+                       for g, s in rep["groups"].items()}})
+    body = {"experiment": name, "scale": scale_name, "scale_settings": SCALES[scale_name], "data": str(data),
+            "seconds": round(time.monotonic() - t0, 1), "encodings": encodings or {}, "runs": results}
+    (out / "results.json").write_text(json.dumps(body, indent=1))
+    (out / "results.md").write_text(markdown(body))
+    return body
+
+
+def _f(v) -> str:
+    return "–" if v is None else f"{v:.3f}"
+
+
+def markdown(body: dict) -> str:
+    name = body["experiment"]
+    head = [f"### {name} (scale {body['scale']}, data {body['data']})", ""]
+    if name in ("table2", "table3"):
+        rows = []
+        for classes, cols in ((6, ("trunk", "branch", "twig", "leaf")), (4, ("wood", "leaf"))):
+            w = " | ".join(f"{c} (w)" for c in cols)
+            nw = " | ".join(f"{c} (nw)" for c in cols)
+            rows += [f"**{classes} classes** (w = median-frequency weighted loss, nw = non-weighted)", "",
+                     f"| network | {w} | total (w) | {nw} | total (nw) |",
+                     "|---|" + "---|" * (2 * len(cols) + 2)]
+            order = []
+            for r in body["runs"]:
+                if r["key"]["classes"] == classes and r["key"]["row"] not in order:
+                    order.append(r["key"]["row"])
+            for row in order:
+                cells = []
+                for weighted in (True, False):
+                    m = next((r["metrics"] for r in body["runs"] if r["key"]["row"] == row
+                              and r["key"]["classes"] == classes and r["key"]["weighted"] == weighted), None)
+                    if m is None:
+                        cells += ["–"] * (len(cols) + 1)
+                    else:
+                        cells += [_f(m["recall"].get(c)) for c in cols] + [_f(m["total_accuracy_tree"])]
+                rows.append(f"| {row} | " + " | ".join(cells) + " |")
+            rows.append("")
+        return "\n".join(head + ["Class accuracy (recall); total excludes ground and sky.", ""] + rows)
+    rows = ["| network | classes | k species | in-species acc (mean ± std) | out-of-species acc (mean ± std) | runs |",
+            "|---|---|---|---|---|---|"]
+    import numpy as np
+
+    cells: dict = {}
+    for r in body["runs"]:
+        k = r["key"]
+        for g in ("in_species", "out_of_species"):
+            v = r["groups"].get(g, {}).get("total_accuracy_tree")
+            if v is not None:
+                cells.setdefault((k["arch"], k["classes"], k["k"]), {}).setdefault(g, []).append(v)
+    for (arch, classes, k), d in sorted(cells.items()):
+        ms = [f"{np.mean(d[g]):.3f} ± {np.std(d[g]):.3f}" if d.get(g) else "–" for g in ("in_species", "out_of_species")]
+        rows.append(f"| {arch}-a | {classes} | {k} | {ms[0]} | {ms[1]} | {len(d.get('in_species', []))} |")
+    return "\n".join(head + rows)
+
+
+__all__ = ["SCALES", "grid", "run_experiment", "markdown", "CHANNELS"]

@@ -1,0 +1,225 @@
+"""Model bundle export: a run directory -> model.onnx + model.json (docs/model-bundle.md).
+
+The bundle's contract is deliberately small: inputs "rgb" float32 [1,3,H,W] and (for RGB-D
+models) "depth" float32 [1,C,H,W], both already normalised as model.json says; output
+"logits" float32 [1,K,H,W]. The edge takes argmax over K.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .models import ScaledInput, count_parameters
+from .train import load_model
+
+BUNDLE_FORMAT = "arborseg-model-bundle"
+OPSET = 17
+
+
+class _RgbOnly(nn.Module):
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, rgb):
+        return self.model(rgb, None)
+
+
+class _RgbDepth(nn.Module):
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, rgb, depth):
+        return self.model(rgb, depth)
+
+
+def export_scale(train_size, size) -> float:
+    """Scale at which the model runs inside the graph so that it sees its training resolution."""
+    tw, th = train_size
+    w, h = size
+    sw, sh = tw / w, th / h
+    if abs(sw - sh) > 0.02 * max(sw, sh):
+        raise ValueError(f"--size: {w}x{h} has another aspect ratio than the training size {tw}x{th}; "
+                         f"use --keep-scale to run the network at {w}x{h} directly")
+    return sh
+
+
+def wrap(model: nn.Module, meta: dict, scale: float) -> nn.Module:
+    m = ScaledInput(model, scale) if scale != 1.0 else model
+    return _RgbOnly(m) if meta["inputs"] == ["rgb"] else _RgbDepth(m)
+
+
+def example_inputs(meta: dict, size, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    w, h = size
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.randn(1, 3, h, w, generator=g)
+    if meta["inputs"] == ["rgb"]:
+        return (rgb,)
+    return rgb, torch.randn(1, meta["depth_encoding"]["channels"], h, w, generator=g)
+
+
+def ort_session(path: str | Path, threads: int = 2):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def parity(net: nn.Module, sess, inputs_list: list[tuple[torch.Tensor, ...]], names: list[str]) -> dict:
+    """Label agreement and max |logit difference| between torch and onnxruntime."""
+    agree = total = 0
+    max_diff = 0.0
+    with torch.no_grad():
+        for inputs in inputs_list:
+            ref = net(*inputs).numpy()
+            out = sess.run(["logits"], {n: t.numpy() for n, t in zip(names, inputs)})[0]
+            agree += int((ref.argmax(1) == out.argmax(1)).sum())
+            total += ref.shape[0] * ref.shape[2] * ref.shape[3]
+            max_diff = max(max_diff, float(np.abs(ref - out).max()))
+    return {"label_agreement": agree / total, "max_abs_logit_diff": max_diff, "frames": len(inputs_list)}
+
+
+def bench(sess, inputs: dict, repeat: int = 30, warmup: int = 3) -> dict:
+    for _ in range(warmup):
+        sess.run(None, inputs)
+    t = []
+    for _ in range(repeat):
+        t0 = time.perf_counter_ns()
+        sess.run(None, inputs)
+        t.append((time.perf_counter_ns() - t0) / 1e6)
+    a = np.asarray(t)
+    med = float(np.median(a))
+    return {"median_ms": med, "p99_ms": float(np.percentile(a, 99)), "fps": 1000 / med, "n": repeat}
+
+
+def real_inputs(run_meta: dict, cfg_path: Path, size, limit: int) -> list[tuple]:
+    """Normalised test frames of the run's own data (parity and calibration on real content)."""
+    from . import config as config_mod
+    from .data import SampleConfig, index_frames, prepare, split
+    from .dataset import to_tensors
+    from .depth_encoding import depth_encoder
+
+    try:
+        cfg = config_mod.load(cfg_path)
+        refs, readers = index_frames(cfg.data.root)
+    except (ValueError, OSError):
+        return []
+    _, test = split(refs, cfg.split)
+    enc = depth_encoder(cfg.depth_encoding) if cfg.depth_encoding else None
+    n = run_meta["normalisation"]
+    out = []
+    for r in (test or refs)[:limit]:
+        frame = readers[r.recording].load(r.index).frame
+        s = prepare(frame, SampleConfig(size[0], size[1], cfg.data.num_classes), enc, None,
+                    np.random.default_rng(0))
+        t = to_tensors(s.rgb, s.depth, s.labels, np.asarray(n["rgb_mean"], np.float32),
+                       np.asarray(n["rgb_std"], np.float32), n["depth_mean"], n["depth_std"])
+        ins = (t["rgb"][None],) if run_meta["inputs"] == ["rgb"] else (t["rgb"][None], t["depth"][None])
+        out.append((ins, s.labels))
+    return out
+
+
+def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool = False,
+           int8: bool = False, bench_repeat: int = 0, parity_frames: int = 4) -> dict:
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    model, meta = load_model(run_dir)
+    train_size = tuple(meta["train_size"])
+    size = tuple(size) if size else train_size
+    scale = 1.0 if keep_scale else export_scale(train_size, size)
+    net = wrap(model, meta, scale).eval()
+    names = list(meta["inputs"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    onnx_path = out_dir / "model.onnx"
+    with torch.no_grad():
+        torch.onnx.export(net, example_inputs(meta, size), str(onnx_path), input_names=names,
+                          output_names=["logits"], opset_version=OPSET, do_constant_folding=True, dynamo=False)
+    sess = ort_session(onnx_path)
+    frames = real_inputs(meta, run_dir / "config.toml", size, max(parity_frames, 8 if int8 else 0))
+    inputs_list = [f[0] for f in frames[:parity_frames]] or [example_inputs(meta, size, s) for s in range(2)]
+    par = parity(net, sess, inputs_list, names)
+    w, h = size
+    c = meta["depth_encoding"]["channels"]
+    bundle = {
+        "format": BUNDLE_FORMAT,
+        "version": 1,
+        "architecture": {"arch": meta["spec"]["arch"], "spec": meta["spec"], "parameters": count_parameters(model),
+                         "schedule": meta["schedule"], "weighting": meta["weighting"],
+                         "internal_scale": scale},
+        "classes": meta["classes"],
+        "palette": meta["classes"]["palette"],
+        "inputs": [{"name": "rgb", "shape": [1, 3, h, w], "dtype": "float32", "layout": "NCHW, RGB order",
+                    "normalisation": {"scale": 1 / 255, "mean": meta["normalisation"]["rgb_mean"],
+                                      "std": meta["normalisation"]["rgb_std"]}}]
+        + ([] if names == ["rgb"] else [{
+            "name": "depth", "shape": [1, c, h, w], "dtype": "float32", "layout": "NCHW",
+            "normalisation": {"scale": 1 / 255, "mean": [meta["normalisation"]["depth_mean"]] * c,
+                              "std": [meta["normalisation"]["depth_std"]] * c}}]),
+        "outputs": [{"name": "logits", "shape": [1, len(meta["classes"]["names"]), h, w], "dtype": "float32"}],
+        "input_size": [w, h],
+        "train_size": list(train_size),
+        "depth_encoding": meta["depth_encoding"],
+        "noise": meta["noise"],
+        "training_data": meta["training_data"],
+        "metrics": meta["metrics"],
+        "parity": par,
+        "source_commit": meta["source_commit"],
+        "run": meta["run"],
+        "opset": OPSET,
+    }
+    if bench_repeat:
+        feeds = {n: t.numpy() for n, t in zip(names, inputs_list[0])}
+        bundle["speed"] = {"onnxruntime_cpu_2_threads": bench(sess, feeds, bench_repeat)}
+    if int8:
+        bundle["int8"] = quantize(onnx_path, out_dir / "model.int8.onnx", frames, names, bench_repeat)
+    (out_dir / "model.json").write_text(json.dumps(bundle, indent=1))
+    return bundle
+
+
+def quantize(fp32_path: Path, int8_path: Path, frames: list, names: list[str], bench_repeat: int) -> dict:
+    """Static INT8 (QDQ, per-channel weights) calibrated on the run's frames; accuracy vs fp32."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    if not frames:
+        raise ValueError("--int8: calibration needs the run's data (data.root in its config.toml) to exist")
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter([{n: t.numpy() for n, t in zip(names, f[0])} for f in frames])
+
+        def get_next(self):
+            return next(self.it, None)
+
+    pre = int8_path.with_name("model.pre.onnx")
+    quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
+    quantize_static(str(pre), str(int8_path), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+    pre.unlink(missing_ok=True)
+    s32, s8 = ort_session(fp32_path), ort_session(int8_path)
+    acc = {}
+    for tag, s in (("fp32", s32), ("int8", s8)):
+        ok = n = 0
+        for ins, labels in frames:
+            pred = s.run(["logits"], {k: t.numpy() for k, t in zip(names, ins)})[0].argmax(1)[0]
+            valid = labels != 255
+            ok += int((pred[valid] == labels[valid]).sum())
+            n += int(valid.sum())
+        acc[tag] = ok / n if n else None
+    out = {"file": int8_path.name, "calibration_frames": len(frames), "pixel_accuracy": acc,
+           "accuracy_delta": (acc["int8"] - acc["fp32"]) if n else None}
+    if bench_repeat:
+        feeds = {k: t.numpy() for k, t in zip(names, frames[0][0])}
+        out["speed_fp32"] = bench(s32, feeds, bench_repeat)
+        out["speed_int8"] = bench(s8, feeds, bench_repeat)
+        out["speedup"] = out["speed_fp32"]["median_ms"] / out["speed_int8"]["median_ms"]
+    return out
