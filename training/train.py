@@ -142,6 +142,7 @@ class Trainer:
         self.sample_cfg = SampleConfig(cfg.data.width, cfg.data.height, cfg.data.num_classes)
         self.progress = progress and self.dist.main
         self.history: list[dict] = []
+        self.ddp_checksums: dict[str, list[float]] = {}
 
     # -- files -------------------------------------------------------------------------
     def prepare_run_dir(self) -> None:
@@ -224,7 +225,8 @@ class Trainer:
         final_report = self.validate(model, "final", -1, save=False) if self.dist.main else None
         if self.dist.main:
             self.save_model(model, final_report)
-            self.write_metrics({"final": final_report})
+            self.write_metrics({"final": final_report, **({"ddp_param_checksums": self.ddp_checksums}
+                                                          if self.ddp_checksums else {})})
         self.barrier()
         return {"run_dir": str(self.run_dir), "final": final_report}
 
@@ -267,10 +269,23 @@ class Trainer:
                 self.history = [h for h in self.history if (h["phase"], h["epoch"]) != (phase, epoch)] + [record]
                 self.write_metrics()
             self.barrier()
+        if self.dist.world > 1:
+            self.ddp_checksums[phase] = self.gather_checksums(model)
         if self.dist.main:
             _atomic_torch(self.ckpt(phase, "final"), {"phase": phase, "model": model.state_dict()})
+            self.write_metrics({"ddp_param_checksums": self.ddp_checksums} if self.ddp_checksums else None)
         self.barrier()
         return model.cpu()
+
+    def gather_checksums(self, model) -> list[float]:
+        """Every rank's parameter checksum: DDP keeps the replicas identical, so they must agree."""
+        import torch.distributed as dist
+
+        local = torch.tensor([float(sum(p.detach().double().sum() for p in model.parameters()))],
+                             dtype=torch.float64, device=self.device)
+        out = [torch.zeros_like(local) for _ in range(self.dist.world)]
+        dist.all_gather(out, local)
+        return [float(t.item()) for t in out]
 
     def train_epoch(self, net, opt, ds, phase, epoch, epochs, weights):
         from tqdm import tqdm

@@ -1,0 +1,127 @@
+"""Pure maths of training: class weights, metrics, augmentation (numpy only, no runner)."""
+import numpy as np
+import pytest
+
+from training.augment import AugmentConfig, augment, color_jitter, scale_crop
+from training.metrics import (Evaluator, boundary_f1, confusion, half_width, iou, recall, summarize,
+                              thickness_counts, total_accuracy)
+from training.weights import PixelCounter, median_frequency_weights
+
+VOID = 255
+
+
+def test_median_frequency_hand_computed_with_absent_class():
+    # image A: 6 px of class 0, 2 px of class 1; image B: 4 px class 0, 4 px class 2 (class 3 absent)
+    pc = PixelCounter(4)
+    pc.add(np.array([[0, 0, 0, 0], [0, 0, 1, 1]], np.uint8))
+    pc.add(np.array([[0, 0, 2, 2], [0, 0, 2, 2]], np.uint8))
+    assert pc.class_pixels.tolist() == [10, 2, 4, 0]
+    assert pc.image_pixels.tolist() == [16, 8, 8, 0]
+    w = median_frequency_weights(pc.class_pixels, pc.image_pixels)
+    freq = np.array([10 / 16, 2 / 8, 4 / 8])
+    med = np.median(freq)  # 0.5
+    assert np.all(np.isfinite(w))
+    np.testing.assert_allclose(w[:3], med / freq)
+    assert w[3] == 0.0
+    np.testing.assert_allclose(w[:3], [0.8, 2.0, 1.0])
+
+
+def test_weights_ignore_void_and_nothing_present():
+    pc = PixelCounter(3)
+    pc.add(np.array([[VOID, VOID], [1, 1]], np.uint8))
+    assert pc.class_pixels.tolist() == [0, 2, 0] and pc.image_pixels.tolist() == [0, 2, 0]
+    assert median_frequency_weights([0, 0, 0], [0, 0, 0]).tolist() == [0, 0, 0]
+
+
+def test_confusion_and_metrics_against_hand_computed():
+    gt = np.array([[0, 0, 1, 1], [2, 2, 3, VOID]], np.uint8)
+    pred = np.array([[0, 1, 1, 1], [2, 3, 3, 0]], np.uint8)
+    cm = confusion(gt, pred, 4)
+    expect = np.array([[1, 1, 0, 0], [0, 2, 0, 0], [0, 0, 1, 1], [0, 0, 0, 1]])
+    assert cm.tolist() == expect.tolist()  # the void pixel (predicted 0) is not counted
+    np.testing.assert_allclose(recall(cm), [0.5, 1.0, 0.5, 1.0])
+    np.testing.assert_allclose(iou(cm), [1 / 2, 2 / 3, 1 / 2, 1 / 2])
+    assert total_accuracy(cm) == pytest.approx(5 / 7)
+    # paper's total: tree classes only (here ids 2, 3 of names ground, sky, wood, leaf)
+    s = summarize(cm, ["ground", "sky", "wood", "leaf"])
+    assert s["total_accuracy_tree"] == pytest.approx(2 / 3)
+    assert s["miou"] == pytest.approx(np.mean([1 / 2, 2 / 3, 1 / 2, 1 / 2]))
+
+
+def test_absent_class_has_no_recall_not_zero():
+    cm = confusion(np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8), 3)
+    s = summarize(cm, ["ground", "sky", "leaf"])
+    assert s["recall"]["sky"] is None and s["recall"]["ground"] == 1.0
+    assert s["miou"] == 1.0
+
+
+def test_confusion_rejects_bad_predictions():
+    with pytest.raises(ValueError, match="shape"):
+        confusion(np.zeros((2, 2), np.uint8), np.zeros((3, 2), np.uint8), 2)
+    with pytest.raises(ValueError, match="< 2"):
+        confusion(np.zeros((2, 2), np.uint8), np.full((2, 2), 5, np.uint8), 2)
+
+
+def test_boundary_f1():
+    gt = np.zeros((30, 30), np.uint8)
+    gt[10:20, 10:20] = 1
+    assert boundary_f1(gt, gt, 1, 2.0) == 1.0
+    shifted = np.zeros_like(gt)
+    shifted[10:20, 13:23] = 1  # 3 px to the right
+    f_tight = boundary_f1(gt, shifted, 1, 2.0)
+    f_loose = boundary_f1(gt, shifted, 1, 3.0)
+    assert 0 < f_tight < 1 and f_loose == 1.0
+    assert boundary_f1(gt, np.zeros_like(gt), 1, 2.0) == 0.0
+    assert boundary_f1(np.zeros_like(gt), np.zeros_like(gt), 1, 2.0) is None
+
+
+def test_thin_recall_by_half_width():
+    gt = np.zeros((40, 60), np.uint8)
+    gt[5, 5:55] = 4  # a 1-px twig: half-width <= 2
+    gt[20:38, 10:50] = 4  # an 18-px-thick slab: its inside is > 8 px from background
+    hw = half_width(gt == 4)
+    assert hw[5, 30] <= 2 and hw[29, 30] > 8
+    pred = np.zeros_like(gt)
+    pred[20:38, 10:50] = 4  # finds the thick part, misses the thin one
+    counts = thickness_counts(gt, pred, 4)
+    assert counts[0, 0] >= 50 and counts[0, 1] == 0  # thin pixels: none recalled
+    assert counts[3, 0] > 0 and counts[3, 1] == counts[3, 0]
+    assert counts[:, 0].sum() == (gt == 4).sum()
+
+
+def test_evaluator_groups_and_report():
+    ev = Evaluator(["ground", "sky", "trunk", "branch", "twig", "leaf"])
+    gt = np.array([[0, 2], [5, 5]], np.uint8)
+    ev.add(gt, gt, "in_species")
+    ev.add(gt, np.array([[0, 5], [5, 5]], np.uint8), "out_of_species")
+    r = ev.report()
+    assert r["groups"]["in_species"]["total_accuracy_tree"] == 1.0
+    assert r["groups"]["out_of_species"]["total_accuracy_tree"] == pytest.approx(2 / 3)
+    assert r["total_accuracy_tree"] == pytest.approx(5 / 6)
+    assert np.asarray(r["confusion"]).sum() == 8 and r["images"] == 2
+
+
+def test_augment_is_deterministic_and_keeps_alignment():
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (20, 24, 3), dtype=np.uint8)
+    labels = rng.integers(0, 6, (20, 24), dtype=np.uint8)
+    enc = np.repeat(labels[..., None] * 40, 3, axis=2).astype(np.uint8)  # encoding tied to the labels
+    cfg = AugmentConfig(jitter=0.0)
+    a = augment(rgb, enc, labels, cfg, np.random.default_rng(7))
+    b = augment(rgb, enc, labels, cfg, np.random.default_rng(7))
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    _, e2, l2 = a
+    valid = l2 != VOID
+    assert np.array_equal(e2[..., 0][valid], (l2[valid] * 40).astype(np.uint8))  # geometry applied alike
+    assert np.all(e2[~valid] == 0)
+
+
+def test_scale_crop_pads_with_void_and_color_jitter_bounds():
+    labels = np.ones((10, 10), np.uint8)
+    _, _, lab = scale_crop(np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10, 1), np.uint8), labels, 0.5,
+                           np.random.default_rng(0))
+    assert (lab == 1).sum() == 25 and (lab == VOID).sum() == 75
+    img = np.full((4, 4, 3), 200, np.uint8)
+    assert np.all(color_jitter(img, 1.5, 1.0, 1.0) == 255)
+    assert np.all(color_jitter(img, 0.5, 1.0, 1.0) == 100)
