@@ -1,0 +1,177 @@
+"""Training runs end to end on tiny analytic recordings: run dir, async LR groups, resume, DDP."""
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import ROOT, arborseg  # noqa: E402
+from training import config as config_mod  # noqa: E402
+from training.config import to_toml  # noqa: E402
+from training.data import SplitConfig, index_frames, split  # noqa: E402
+from training.toydata import make_toy_dataset  # noqa: E402
+from training.train import Trainer, param_groups  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return make_toy_dataset(tmp_path_factory.mktemp("toy") / "data", species=2, instances=2, frames=3)
+
+
+def cfg_dict(root, out, name, **sections):
+    d = {"run": {"name": name, "out": str(out), "seed": 3, "threads": 1},
+         "data": {"root": str(root), "width": 45, "height": 37},
+         "model": {"arch": "rgb_hha", "width_mult": 0.125, "pretrained": False},
+         "schedule": {"mode": "sync", "epochs": 1, "batch_size": 2, "max_steps_per_epoch": 2, "val_frames": 2}}
+    for k, v in sections.items():
+        d.setdefault(k, {}).update(v)
+    return d
+
+
+def make(d):
+    return config_mod.from_dict(d, "test")
+
+
+def test_split_holds_out_last_instance_per_species(toy):
+    refs, _ = index_frames(toy)
+    assert len(refs) == 12 and {r.species for r in refs} == {"species0", "species1"}
+    train, test = split(refs, SplitConfig())
+    assert {r.instance for r in train} == {"inst0"} and {r.instance for r in test} == {"inst1"}
+    train, test = split(refs, SplitConfig(train_species=["species1"]))
+    assert {r.species for r in train} == {"species1"} and len(test) == 6
+
+
+def test_config_errors_name_the_key(toy, tmp_path):
+    with pytest.raises(ValueError, match=r"schedule\.epochz: unknown key"):
+        make(cfg_dict(toy, tmp_path, "x", schedule={"epochz": 1}))
+    with pytest.raises(ValueError, match=r"schedule\.mode: async needs a late-fusion"):
+        make(cfg_dict(toy, tmp_path, "x", model={"arch": "rgb"}, schedule={"mode": "async"}))
+    with pytest.raises(ValueError, match=r"data\.num_classes"):
+        make(cfg_dict(toy, tmp_path, "x", data={"num_classes": 5}))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[run\nname=1")
+    with pytest.raises(ValueError, match="bad.toml: not valid TOML"):
+        config_mod.load(bad)
+
+
+def test_sync_run_writes_run_directory(toy, tmp_path):
+    cfg = make(cfg_dict(toy, tmp_path, "sync6", schedule={"epochs": 2}))
+    res = Trainer(cfg, progress=False).run()
+    rd = Path(res["run_dir"])
+    assert make(config_mod.tomllib.loads((rd / "config.toml").read_text())).schedule.epochs == 2
+    m = json.loads((rd / "metrics.json").read_text())
+    assert [(e["phase"], e["epoch"]) for e in m["epochs"]] == [("full", 0), ("full", 1)]
+    assert all(e["steps"] == 2 and np.isfinite(e["train_loss"]) for e in m["epochs"])
+    cm = json.loads((rd / "confusion" / "full-e001.json").read_text())
+    assert np.asarray(cm["confusion"]).shape == (6, 6)
+    assert np.asarray(cm["confusion"]).sum() == 2 * 45 * 37  # val_frames=2 frames, no void in the scene
+    w = json.loads((rd / "class_weights.json").read_text())
+    assert len(w["weights"]) == 6 and all(np.isfinite(w["weights"]))
+    assert (rd / "checkpoints" / "full-last.pt").exists() and (rd / "model.pt").exists()
+
+
+def test_four_class_run(toy, tmp_path):
+    cfg = make(cfg_dict(toy, tmp_path, "c4", data={"num_classes": 4}, schedule={"weighting": "none"}))
+    rep = Trainer(cfg, progress=False).run()["final"]
+    assert list(rep["recall"]) == ["ground", "sky", "wood", "leaf"]
+    assert np.asarray(rep["confusion"]).shape == (4, 4)
+
+
+def test_async_lr_groups_update_at_their_rates(toy, tmp_path):
+    """One plain-SGD step (no momentum, no decay): every parameter moves by lr x grad of its group."""
+    lrs = {"lr_depth": 1e-5, "lr_rgb_encoder": 1e-3, "lr_rest": 1e-1}
+    cfg = make(cfg_dict(toy, tmp_path, "lrs", schedule={"mode": "async", "momentum": 0.0, "weight_decay": 0.0,
+                                                        **lrs}))
+    t = Trainer(cfg, progress=False)
+    model = t.new_model("fused", {"rgb": t.new_model("rgb", {}), "depth": t.new_model("depth", {})})
+    groups = param_groups("fused", model, cfg)
+    assert {g["name"]: g["lr"] for g in groups} == {"depth": 1e-5, "rgb_encoder": 1e-3, "rest": 1e-1}
+    opt = torch.optim.SGD(groups, lr=0.0)
+    batch = next(iter(t.loader(t.dataset(t.train_refs, True), "fused", 0)))
+    model.train()
+    loss = torch.nn.functional.cross_entropy(model(batch["rgb"], batch["depth"]), batch["labels"], ignore_index=255)
+    opt.zero_grad()
+    loss.backward()
+    before = {id(p): p.detach().clone() for p in model.parameters()}
+    grads = {id(p): p.grad.detach().clone() for p in model.parameters()}
+    opt.step()
+    measured = {}
+    for g in groups:
+        steps = torch.cat([(before[id(p)] - p.detach()).flatten() for p in g["params"]])
+        gr = torch.cat([grads[id(p)].flatten() for p in g["params"]])
+        measured[g["name"]] = float(steps.abs().sum() / gr.abs().sum())  # effective rate of the group
+    assert measured["depth"] == pytest.approx(1e-5, rel=1e-3)
+    assert measured["rgb_encoder"] == pytest.approx(1e-3, rel=1e-3)
+    assert measured["rest"] == pytest.approx(1e-1, rel=1e-3)
+
+
+def test_async_run_phases_and_fusion_start(toy, tmp_path):
+    cfg = make(cfg_dict(toy, tmp_path, "async", schedule={"mode": "async", "epochs_rgb": 1, "epochs_depth": 1,
+                                                          "epochs_fused": 1, "lr_depth": 0.0}))
+    rd = Path(Trainer(cfg, progress=False).run()["run_dir"])
+    m = json.loads((rd / "metrics.json").read_text())
+    assert [e["phase"] for e in m["epochs"]] == ["rgb", "depth", "fused"]
+    assert set(m["epochs"][2]["lr"]) == {"depth", "rgb_encoder", "rest"}
+    depth_final = torch.load(rd / "checkpoints" / "depth-final.pt", weights_only=True)["model"]
+    fused = torch.load(rd / "checkpoints" / "fused-final.pt", weights_only=True)["model"]
+    # lr_depth = 0: the depth branch after fine-tuning is exactly the separately trained HHA-net
+    # (BatchNorm running statistics still move, so compare the weights only)
+    for k, v in depth_final.items():
+        if k.startswith("branch.") and k.endswith("weight"):
+            assert torch.equal(fused["depth_branch." + k[len("branch."):]], v), k
+
+
+def _weights(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_resume_reproduces_the_same_weights(toy, tmp_path):
+    full = make(cfg_dict(toy, tmp_path, "straight", schedule={"epochs": 2}))
+    Trainer(full, progress=False).run()
+    # the interrupted run: stops after epoch 0, then resumes
+    first = make(cfg_dict(toy, tmp_path, "resumed", schedule={"epochs": 1}))
+    Trainer(first, progress=False).run()
+    rd = tmp_path / "resumed"
+    (rd / "checkpoints" / "full-final.pt").unlink()  # as if killed before the phase ended
+    (rd / "model.pt").unlink()
+    cfg_path = tmp_path / "resumed.toml"
+    cfg_path.write_text(to_toml(cfg_dict(toy, tmp_path, "resumed", schedule={"epochs": 2})))
+    p = arborseg("train", cfg_path, "--no-progress", timeout=300)
+    assert p.returncode == 2 and "--resume" in p.stderr
+    p = arborseg("train", cfg_path, "--resume", "--no-progress", timeout=300)
+    assert p.returncode == 0, p.stderr
+    a, b = _weights(tmp_path / "straight" / "model.pt"), _weights(rd / "model.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    m = json.loads((rd / "metrics.json").read_text())
+    assert [e["epoch"] for e in m["epochs"]] == [0, 1]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_on_cpu_with_gloo_world_size_2(toy, tmp_path):
+    cfg_path = tmp_path / "ddp.toml"
+    cfg_path.write_text(to_toml(cfg_dict(toy, tmp_path, "ddp", schedule={"epochs": 1, "max_steps_per_epoch": 0})))
+    env = dict(os.environ, OMP_NUM_THREADS="1", GLOO_SOCKET_IFNAME="lo", MASTER_ADDR="127.0.0.1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--nnodes", "1",
+           "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
+           "-m", "edge.cli.main", "train", str(cfg_path), "--no-progress"]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    m = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
+    assert m["world_size"] == 2
+    # 6 training frames, batch 2: each rank sees 3 frames in 2 steps
+    assert m["epochs"][0]["samples"] == 3 and m["epochs"][0]["steps"] == 2
+    sums = m["ddp_param_checksums"]["full"]
+    assert len(sums) == 2 and sums[0] == sums[1]  # replicas stayed identical
