@@ -1,0 +1,142 @@
+"""Export bundle (torch vs onnxruntime parity), `arborseg eval`, experiments, light --help."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+
+from conftest import PY, ROOT, arborseg  # noqa: E402
+from training import config as config_mod  # noqa: E402
+from training.toydata import make_toy_dataset  # noqa: E402
+from training.train import Trainer, load_model  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("exp")
+    root = make_toy_dataset(base / "data", species=2, instances=2, frames=3)
+    out = {}
+    for arch, mode in (("edge_lite", "async"), ("rgb", "sync")):
+        d = {"run": {"name": arch, "out": str(base / "runs"), "threads": 1},
+             "data": {"root": str(root), "width": 45, "height": 37},
+             "model": {"arch": arch, "width_mult": 0.125, "pretrained": arch == "edge_lite"},
+             "schedule": {"mode": mode, "epochs": 2, "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 1,
+                          "batch_size": 2, "max_steps_per_epoch": 3}}
+        Trainer(config_mod.from_dict(d, "test"), progress=False).run()
+        out[arch] = base / "runs" / arch
+    return out
+
+
+def ort_labels(sess, feeds):
+    return sess.run(["logits"], feeds)[0].argmax(1)
+
+
+@pytest.mark.parametrize("arch", ["edge_lite", "rgb"])
+def test_export_bundle_and_parity(runs, tmp_path, arch):
+    bundle = tmp_path / "bundle"
+    p = arborseg("export", runs[arch], "--out", bundle, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    meta = json.loads((bundle / "model.json").read_text())
+    for key in ("architecture", "classes", "palette", "inputs", "outputs", "depth_encoding", "training_data",
+                "metrics", "source_commit", "input_size"):
+        assert key in meta, key
+    assert meta["architecture"]["arch"] == arch
+    assert meta["classes"]["names"] == ["ground", "sky", "trunk", "branch", "twig", "leaf"]
+    sess = ort.InferenceSession(str(bundle / "model.onnx"), providers=["CPUExecutionProvider"])
+    names = [i.name for i in sess.get_inputs()]
+    assert names == (["rgb", "depth"] if arch == "edge_lite" else ["rgb"])
+    assert [i["shape"] for i in meta["inputs"]] == [list(i.shape) for i in sess.get_inputs()]
+    assert sess.get_outputs()[0].name == "logits" and list(sess.get_outputs()[0].shape) == [1, 6, 37, 45]
+    # our own parity check on fresh inputs: labels agree on >= 99.9 % of pixels
+    model, _ = load_model(runs[arch])
+    g = torch.Generator().manual_seed(5)
+    agree = total = 0
+    for _ in range(3):
+        rgb = torch.randn(1, 3, 37, 45, generator=g)
+        depth = torch.randn(1, 3, 37, 45, generator=g)
+        with torch.no_grad():
+            ref = model(rgb, depth if arch == "edge_lite" else None).argmax(1).numpy()
+        feeds = {"rgb": rgb.numpy()} | ({"depth": depth.numpy()} if arch == "edge_lite" else {})
+        agree += int((ort_labels(sess, feeds) == ref).sum())
+        total += ref.size
+    assert agree / total >= 0.999
+    assert meta["parity"]["label_agreement"] >= 0.999
+
+
+def test_export_at_deployment_size_runs_at_training_scale(runs, tmp_path):
+    bundle = tmp_path / "b2"
+    p = arborseg("export", runs["edge_lite"], "--out", bundle, "--size", "90x74", "--int8", "--bench", "3",
+                 timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    meta = json.loads((bundle / "model.json").read_text())
+    assert meta["input_size"] == [90, 74] and meta["architecture"]["internal_scale"] == pytest.approx(0.5)
+    assert meta["parity"]["label_agreement"] >= 0.999
+    q = meta["int8"]
+    assert (bundle / q["file"]).exists() and q["calibration_frames"] > 0
+    assert set(q["pixel_accuracy"]) == {"fp32", "int8"} and q["accuracy_delta"] is not None
+    assert q["speed_int8"]["median_ms"] > 0 and meta["speed"]["onnxruntime_cpu_2_threads"]["n"] == 3
+    bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "b3", "--size", "90x20")
+    assert bad.returncode == 2 and "aspect ratio" in bad.stderr
+
+
+def test_eval_cli_reports_metrics(runs, tmp_path):
+    p = arborseg("eval", runs["rgb"], "--json", timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rep = json.loads(p.stdout)
+    cm = np.asarray(rep["confusion"])
+    assert cm.shape == (6, 6) and cm.sum() == rep["images"] * 45 * 37 and rep["images"] == 6
+    assert set(rep["groups"]) == {"in_species"}
+    diag_tree = cm[2:, 2:].trace()
+    assert rep["total_accuracy_tree"] == pytest.approx(diag_tree / cm[2:].sum())
+    assert len(rep["thin_recall"]["recall"]) == 4 and set(rep["boundary_f1"]) == set(rep["recall"])
+    assert json.loads((runs["rgb"] / "eval.json").read_text())["confusion"] == rep["confusion"]
+    p = arborseg("eval", runs["rgb"])
+    assert "total accuracy" in p.stdout and "| accuracy (recall) |" in p.stdout
+    p = arborseg("eval", tmp_path)
+    assert p.returncode == 2 and "config.toml" in p.stderr
+
+
+def test_experiment_smoke_writes_markdown_and_json(tmp_path):
+    out = tmp_path / "t2"
+    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
+                 "--only", "2", "--no-progress", timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    body = json.loads((out / "results.json").read_text())
+    assert [r["key"]["row"] for r in body["runs"]] == ["RGB", "RGB"]
+    assert [r["key"]["weighted"] for r in body["runs"]] == [True, False]
+    md = (out / "results.md").read_text()
+    assert "| RGB |" in md and "trunk (w)" in md
+    row = next(line for line in md.splitlines() if line.startswith("| RGB |"))
+    total_w = body["runs"][0]["metrics"]["total_accuracy_tree"]
+    assert f"{total_w:.3f}" in row
+    p = arborseg("train", "experiment", "table9", "--data", "toy", "--out", out)
+    assert p.returncode == 2 and "table2, table3 or species" in p.stderr
+
+
+def test_species_grid_combinations():
+    from pathlib import Path
+
+    from training.experiments import grid
+
+    runs = grid("species", "cpu", "d", Path("/nonexistent"), species=[f"s{i}" for i in range(6)])
+    ks = [(r["_key"]["arch"], r["_key"]["k"]) for r in runs]
+    assert ks.count(("rgb_ha", 2)) == 3 and ks.count(("rgb_hha", 5)) == 3
+    for r in runs:
+        assert len(r["split"]["train_species"]) == r["_key"]["k"] and r["schedule"]["mode"] == "async"
+    t2 = grid("table2", "smoke", "d", Path("/x"))
+    assert len(t2) == 7 * 2 * 2  # 6 paper rows + the edge model, x 6/4 classes x weighted/not
+
+
+def test_help_does_not_import_torch():
+    code = ("import sys\nfrom edge.cli.main import main\n"
+            "for argv in (['--help'], ['train', '--help'], ['export', '--help'], ['eval', '--help']):\n"
+            "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+            "print('torch' in sys.modules)")
+    p = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "--resume" in p.stdout and "--int8" in p.stdout
+    assert p.stdout.strip().splitlines()[-1] == "False"
