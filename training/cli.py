@@ -50,6 +50,8 @@ def register_train(sub) -> None:
     p.add_argument("--out", help="experiment output folder (default runs/experiment-NAME-SCALE)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", type=int, default=0, help="experiment: run only the first N cells")
+    p.add_argument("--match", help="experiment: run only the cells whose run name matches this regex, "
+                                   "e.g. 'c6-w$' (6 classes, weighted)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_train)
 
@@ -121,7 +123,7 @@ def _experiment(args) -> int:
         print("note: edge.depth.hha is not installed; using the stand-in HHA/HA encodings", file=sys.stderr)
     try:
         body = run_experiment(args.experiment, args.scale, data, out, args.seed, enc, noise,
-                              progress=not args.no_progress, only=args.only)
+                              progress=not args.no_progress, only=args.only, match=args.match)
     except ValueError as exc:
         return _fail(str(exc))
     print((out / "results.md").read_text())

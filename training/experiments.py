@@ -112,7 +112,7 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
 
 def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed: int = 0,
                    encodings: dict | None = None, noise: str = "kinect", progress: bool = True,
-                   only: int = 0) -> dict:
+                   only: int = 0, match: str | None = None) -> dict:
     from .config import from_dict
     from .data import index_frames
     from .evaluate import evaluate
@@ -123,6 +123,10 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
     refs, _ = index_frames(data)
     species = sorted({r.species for r in refs})
     runs = grid(name, scale_name, data, out, seed, species, encodings, noise)
+    if match:
+        import re
+
+        runs = [r for r in runs if re.search(match, r["run"]["name"])]
     if only:
         runs = runs[:only]
     results = []
@@ -140,7 +144,7 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
             k: rep[k] for k in ("recall", "iou", "miou", "total_accuracy_tree", "pixel_accuracy", "images")},
             "groups": {g: {"total_accuracy_tree": s["total_accuracy_tree"], "miou": s["miou"]}
                        for g, s in rep["groups"].items()}})
-    body = {"experiment": name, "scale": scale_name, "scale_settings": SCALES[scale_name], "data": str(data),
+    body = {"experiment": name, "scale": scale_name, "match": match, "scale_settings": SCALES[scale_name], "data": str(data),
             "seconds": round(time.monotonic() - t0, 1), "encodings": encodings or {}, "runs": results}
     (out / "results.json").write_text(json.dumps(body, indent=1))
     (out / "results.md").write_text(markdown(body))

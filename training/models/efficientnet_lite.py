@@ -118,7 +118,8 @@ class LightDecoder(nn.Module):
     def forward(self, feats):
         x = self.lateral[-1](feats[-1])
         for lat, f in zip(reversed(self.lateral[:-1]), reversed(feats[:-1])):
-            x = F.interpolate(x, size=f.shape[-2:], mode="bilinear", align_corners=False) + lat(f)
+            size = [int(s) for s in f.shape[-2:]]
+            x = F.interpolate(x, size=size, mode="bilinear", align_corners=False) + lat(f)
             x = F.relu(x)
         return self.smooth(x)
 

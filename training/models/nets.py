@@ -17,7 +17,8 @@ from torch import nn
 def _upsample_to(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     if x.shape[-2:] == ref.shape[-2:]:
         return x
-    return F.interpolate(x, size=ref.shape[-2:], mode="bilinear", align_corners=False)
+    size = [int(s) for s in ref.shape[-2:]]  # static sizes: a plain Resize in the ONNX graph
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
 def branch_encoder_parameters(branch: nn.Module):
@@ -96,4 +97,5 @@ class ScaledInput(nn.Module):
         size = [max(1, int(round(int(s) * self.scale))) for s in rgb.shape[-2:]]
         r = F.interpolate(rgb, size=size, mode="bilinear", align_corners=False)
         d = F.interpolate(depth, size=size, mode="nearest") if depth is not None else None
-        return F.interpolate(self.model(r, d), size=rgb.shape[-2:], mode="bilinear", align_corners=False)
+        full = [int(s) for s in rgb.shape[-2:]]
+        return F.interpolate(self.model(r, d), size=full, mode="bilinear", align_corners=False)

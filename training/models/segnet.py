@@ -25,7 +25,7 @@ def conv_bn_relu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
 
 
 def pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int, int]:
-    h, w = x.shape[-2:]
+    h, w = int(x.shape[-2]), int(x.shape[-1])  # python ints: a static Pad in the ONNX graph
     ph, pw = (-h) % multiple, (-w) % multiple
     if ph or pw:
         x = F.pad(x, (0, pw, 0, ph))
