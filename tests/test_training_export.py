@@ -129,6 +129,20 @@ def test_species_grid_combinations():
         assert len(r["split"]["train_species"]) == r["_key"]["k"] and r["schedule"]["mode"] == "async"
     t2 = grid("table2", "smoke", "d", Path("/x"))
     assert len(t2) == 7 * 2 * 2  # 6 paper rows + the edge model, x 6/4 classes x weighted/not
+    t3 = grid("table3", "smoke", "d", Path("/x"), noise="standin_gaussian")
+    assert {r["_key"]["row"] for r in t3} == {"RGB-HHA", "RGB-HHA-a"} and len(t3) == 8
+    assert all(r["data"]["noise"] == r["data"]["eval_noise"] == "standin_gaussian" for r in t3)
+
+
+def test_species_experiment_reports_in_and_out_of_species(tmp_path):
+    out = tmp_path / "sp"
+    p = arborseg("train", "experiment", "species", "--scale", "smoke", "--data", "toy", "--out", out,
+                 "--only", "1", "--no-progress", timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    run = json.loads((out / "results.json").read_text())["runs"][0]
+    assert run["key"]["k"] == 1 and len(run["key"]["combo"]) == 1
+    assert set(run["groups"]) == {"in_species", "out_of_species"}  # 1 of the 3 toy species trained on
+    assert "| rgb_hha-a | 4 | 1 |" in (out / "results.md").read_text()
 
 
 def test_help_does_not_import_torch():

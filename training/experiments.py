@@ -55,13 +55,13 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def _run_cfg(name: str, arch: str, mode: str, classes: int, weighting: str, scale: dict, data: str, out: Path,
-             seed: int, **over) -> dict:
+             seed: int, over: dict | None = None) -> dict:
     enc = {"rgb": "", "rgbd_early": "inverse_depth", "rgb_ha": "ha", "rgb_hha": "hha", "edge_lite": "hha"}[arch]
     d = {"run": {"name": name, "out": str(out / "runs"), "seed": seed},
          "data": {"root": data, "num_classes": classes, "depth_encoding": enc},
          "model": {"arch": arch}, "schedule": {"mode": mode, "weighting": weighting}}
     d = _merge(d, {k: v for k, v in scale.items() if k in ("data", "model", "split", "schedule")})
-    return _merge(d, over)
+    return _merge(d, over or {})
 
 
 def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, species: list[str] | None = None,
@@ -86,7 +86,7 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
         for (row, arch, mode), classes, weighting in itertools.product(rows, (6, 4), ("median_frequency", "none")):
             rn = f"{name}-{arch}-{mode}-c{classes}-{'w' if weighting != 'none' else 'nw'}"
             over = {"data": {"noise": noise, "eval_noise": noise}} if name == "table3" else {}
-            add(_run_cfg(rn, arch, mode, classes, weighting, scale, data, out, seed, **over),
+            add(_run_cfg(rn, arch, mode, classes, weighting, scale, data, out, seed, over),
                 {"row": row, "classes": classes, "weighted": weighting != "none"})
         return runs
     if not species:
@@ -105,7 +105,7 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
             for j, combo in enumerate(sorted(combos)):
                 rn = f"species-{arch}-c{classes}-k{k}-{j}"
                 add(_run_cfg(rn, arch, "async", classes, "none", scale, data, out, seed,
-                             split={"train_species": list(combo)}),
+                             {"split": {"train_species": list(combo)}}),
                     {"arch": arch, "classes": classes, "k": k, "combo": list(combo)})
     return runs
 
