@@ -47,6 +47,16 @@ def test_split_holds_out_last_instance_per_species(toy):
     assert {r.species for r in train} == {"species1"} and len(test) == 6
 
 
+def test_split_orders_numeric_instances_numerically():
+    from training.data import FrameRef
+
+    refs = [FrameRef("r", i, "oak", str(inst)) for i, inst in enumerate([2, 10, 3, 10])]
+    train, test = split(refs, SplitConfig())
+    assert {r.instance for r in test} == {"10"} and len(test) == 2
+    train, test = split(refs, SplitConfig(test_instances=[3]))
+    assert [r.index for r in test] == [2]
+
+
 def test_config_errors_name_the_key(toy, tmp_path):
     with pytest.raises(ValueError, match=r"schedule\.epochz: unknown key"):
         make(cfg_dict(toy, tmp_path, "x", schedule={"epochz": 1}))

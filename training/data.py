@@ -100,7 +100,7 @@ def split(refs: list[FrameRef], cfg: SplitConfig) -> tuple[list[FrameRef], list[
         by_species.setdefault(r.species, {}).setdefault(r.instance, []).append(r)
     train, test = [], []
     for species, insts in sorted(by_species.items()):
-        names = sorted(insts)
+        names = sorted(insts, key=_natural)
         if cfg.test_instances == "last":
             held = {names[-1]} if len(names) > 1 else set()
         else:
@@ -120,6 +120,11 @@ def split(refs: list[FrameRef], cfg: SplitConfig) -> tuple[list[FrameRef], list[
                 train += tr
             test += te
     return train, test
+
+
+def _natural(name: str):
+    """Instance order: numbers numerically (2 before 10), other names alphabetically."""
+    return (0, int(name), "") if name.isdigit() else (1, 0, name)
 
 
 def _spread(frames: list, n: int) -> list:
