@@ -67,6 +67,7 @@ def test_export_bundle_and_parity(runs, tmp_path, arch):
     assert meta["parity"]["label_agreement"] >= 0.999
 
 
+@pytest.mark.slow
 def test_export_at_deployment_size_runs_at_training_scale(runs, tmp_path):
     bundle = tmp_path / "b2"
     p = arborseg("export", runs["edge_lite"], "--out", bundle, "--size", "90x74", "--int8", "--bench", "3",
@@ -100,6 +101,7 @@ def test_eval_cli_reports_metrics(runs, tmp_path):
     assert p.returncode == 2 and "config.toml" in p.stderr
 
 
+@pytest.mark.slow
 def test_experiment_smoke_writes_markdown_and_json(tmp_path):
     out = tmp_path / "t2"
     p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
@@ -134,6 +136,7 @@ def test_species_grid_combinations():
     assert all(r["data"]["noise"] == r["data"]["eval_noise"] == "standin_gaussian" for r in t3)
 
 
+@pytest.mark.slow
 def test_species_experiment_reports_in_and_out_of_species(tmp_path):
     out = tmp_path / "sp"
     p = arborseg("train", "experiment", "species", "--scale", "smoke", "--data", "toy", "--out", out,

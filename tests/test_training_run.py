@@ -141,6 +141,7 @@ def _weights(path):
     return torch.load(path, weights_only=True)["model"]
 
 
+@pytest.mark.slow
 def test_resume_reproduces_the_same_weights(toy, tmp_path):
     full = make(cfg_dict(toy, tmp_path, "straight", schedule={"epochs": 2}))
     Trainer(full, progress=False).run()
@@ -170,6 +171,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_on_cpu_with_gloo_world_size_2(toy, tmp_path):
     cfg_path = tmp_path / "ddp.toml"
     cfg_path.write_text(to_toml(cfg_dict(toy, tmp_path, "ddp", schedule={"epochs": 1, "max_steps_per_epoch": 0})))
