@@ -144,10 +144,12 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
             k: rep[k] for k in ("recall", "iou", "miou", "total_accuracy_tree", "pixel_accuracy", "images")},
             "groups": {g: {"total_accuracy_tree": s["total_accuracy_tree"], "miou": s["miou"]}
                        for g, s in rep["groups"].items()}})
-    body = {"experiment": name, "scale": scale_name, "match": match, "scale_settings": SCALES[scale_name], "data": str(data),
-            "seconds": round(time.monotonic() - t0, 1), "encodings": encodings or {}, "runs": results}
-    (out / "results.json").write_text(json.dumps(body, indent=1))
-    (out / "results.md").write_text(markdown(body))
+        # rewritten after every cell, so a long grid that is stopped still leaves its finished cells
+        body = {"experiment": name, "scale": scale_name, "match": match, "scale_settings": SCALES[scale_name],
+                "data": str(data), "seconds": round(time.monotonic() - t0, 1), "encodings": encodings or {},
+                "cells_done": len(results), "cells": len(runs), "runs": results}
+        (out / "results.json").write_text(json.dumps(body, indent=1))
+        (out / "results.md").write_text(markdown(body))
     return body
 
 
