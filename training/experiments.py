@@ -129,6 +129,8 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
         runs = [r for r in runs if re.search(match, r["run"]["name"])]
     if only:
         runs = runs[:only]
+    if not runs:
+        raise ValueError(f"--match: no cell of {name} matches {match!r}")
     results = []
     t0 = time.monotonic()
     for i, rc in enumerate(runs, 1):
