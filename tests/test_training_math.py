@@ -125,3 +125,32 @@ def test_scale_crop_pads_with_void_and_color_jitter_bounds():
     img = np.full((4, 4, 3), 200, np.uint8)
     assert np.all(color_jitter(img, 1.5, 1.0, 1.0) == 255)
     assert np.all(color_jitter(img, 0.5, 1.0, 1.0) == 100)
+
+
+def test_depth_encoders_by_name(small_intrinsics):
+    from training.depth_encoding import CHANNELS, depth_encoder, depth_noise, standin_ha, standin_hha
+
+    depth = np.full((48, 64), 3.0, np.float32)
+    depth[:5] = np.nan
+    for name in ("inverse_depth", "standin_hha", "standin_ha"):
+        enc = depth_encoder(name)(depth, small_intrinsics, (0, 1, 0), 1.5)
+        assert enc.dtype == np.uint8 and enc.shape == (48, 64, CHANNELS[name])
+        assert np.all(enc[:5] == 0) and np.all(enc[5:] > 0)  # 0 is reserved for invalid depth
+    hha = standin_hha(depth, small_intrinsics, (0, 1, 0), 1.5)
+    assert np.array_equal(standin_ha(depth, small_intrinsics, (0, 1, 0), 1.5), hha[..., [0, 2]])
+    # a fronto-parallel wall with gravity along +y: normal is horizontal, angle 90 deg -> mid-range
+    assert abs(int(np.median(hha[10:40, 10:50, 2])) - 128) <= 2
+    noisy = depth_noise("standin_gaussian")(depth, small_intrinsics, np.random.default_rng(0))
+    assert np.nanstd(noisy[5:]) > 0 and abs(np.nanmean(noisy[5:]) - 3.0) < 0.01
+    with pytest.raises(ValueError, match="data.depth_encoding: unknown"):
+        depth_encoder("hsv")
+
+
+def test_real_hha_plugs_in_when_present(small_intrinsics):
+    pytest.importorskip("edge.depth.hha")
+    from training.depth_encoding import depth_encoder, encoder_ranges
+
+    depth = np.full((48, 64), 3.0, np.float32)
+    assert depth_encoder("hha")(depth, small_intrinsics, (0, 1, 0), 1.5).shape == (48, 64, 3)
+    assert depth_encoder("ha")(depth, small_intrinsics, (0, 1, 0), 1.5).shape == (48, 64, 2)
+    assert "depth_max" in encoder_ranges("hha")

@@ -92,7 +92,11 @@ def encoder_ranges(name: str, ranges=None) -> dict | None:
     if name.startswith("standin") or name == "inverse_depth":
         return dict(STANDIN_RANGES)
     if ranges is None:
-        return None
+        try:
+            from edge.depth.hha import HhaRanges
+        except ImportError:
+            return None
+        ranges = HhaRanges()  # what hha() uses when given no ranges
     return dataclasses.asdict(ranges) if dataclasses.is_dataclass(ranges) else dict(ranges)
 
 
