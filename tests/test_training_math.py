@@ -154,3 +154,28 @@ def test_real_hha_plugs_in_when_present(small_intrinsics):
     assert depth_encoder("hha")(depth, small_intrinsics, (0, 1, 0), 1.5).shape == (48, 64, 3)
     assert depth_encoder("ha")(depth, small_intrinsics, (0, 1, 0), 1.5).shape == (48, 64, 2)
     assert "depth_max" in encoder_ranges("hha")
+
+
+def test_real_kinect_noise_plugs_in_when_present(small_intrinsics):
+    pytest.importorskip("edge.depth.kinect_noise")
+    from training.depth_encoding import depth_noise
+
+    depth = np.full((48, 64), 3.0, np.float32)
+    noisy = depth_noise("kinect")(depth, small_intrinsics, np.random.default_rng(0))
+    assert noisy.shape == depth.shape and noisy.dtype == np.float32
+    assert not np.array_equal(np.nan_to_num(noisy), depth)
+
+
+def test_missing_plugins_give_clear_errors():
+    import importlib.util
+
+    from training.depth_encoding import depth_encoder, depth_noise
+
+    if importlib.util.find_spec("edge.depth.hha") is None:
+        with pytest.raises(ValueError, match="standin_hha"):
+            depth_encoder("hha")
+    if importlib.util.find_spec("edge.depth.kinect_noise") is None:
+        with pytest.raises(ValueError, match="standin_gaussian"):
+            depth_noise("kinect")
+    with pytest.raises(ValueError, match="data.noise: unknown"):
+        depth_noise("salt")
