@@ -165,6 +165,8 @@ def markdown(body: dict) -> str:
     if name in ("table2", "table3"):
         rows = []
         for classes, cols in ((6, ("trunk", "branch", "twig", "leaf")), (4, ("wood", "leaf"))):
+            if not any(r["key"]["classes"] == classes for r in body["runs"]):
+                continue
             w = " | ".join(f"{c} (w)" for c in cols)
             nw = " | ".join(f"{c} (nw)" for c in cols)
             rows += [f"**{classes} classes** (w = median-frequency weighted loss, nw = non-weighted)", "",
