@@ -41,8 +41,12 @@ def test_every_verb_has_help():
     assert p.returncode == 0 and p.stdout.startswith("arborseg ")
 
 
+# The foundation graph: replay -> recorder (the default graph adds the model and the network sinks).
+REPLAY = ["--set", "graph.source=recorded", "--set", "graph.stages=[]", "--set", 'graph.sinks=["recorder"]']
+
+
 def test_run_json_summary(tmp_path):
-    p = arborseg("run", "--json", "--set", f'recorder.out="{tmp_path / "o"}"', "--set", "graph.mode=sequential")
+    p = arborseg("run", "--json", *REPLAY, "--set", f'recorder.out="{tmp_path / "o"}"', "--set", "graph.mode=sequential")
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     n = len(RecordingReader(ROOT / "data/demo"))
@@ -52,7 +56,7 @@ def test_run_json_summary(tmp_path):
 
 
 def test_frames_limit_and_stats_table(tmp_path):
-    p = arborseg("run", "--frames", "5", "--set", f'recorder.out="{tmp_path / "o"}"')
+    p = arborseg("run", "--frames", "5", *REPLAY, "--set", f'recorder.out="{tmp_path / "o"}"')
     assert p.returncode == 0, p.stderr
     assert "recorder" in p.stdout and "total: 5 frames" in p.stdout
     assert len(RecordingReader(tmp_path / "o")) == 5
@@ -61,7 +65,7 @@ def test_frames_limit_and_stats_table(tmp_path):
 def test_sigterm_flushes_the_recorder_and_exits_zero(tmp_path):
     out = tmp_path / "o"
     proc = subprocess.Popen(
-        [PY, "-m", "edge.cli.main", "run", "--json", "--set", "recorded.loop=true", "--set", "recorded.rate=realtime",
+        [PY, "-m", "edge.cli.main", "run", "--json", *REPLAY, "--set", "recorded.loop=true", "--set", "recorded.rate=realtime",
          "--set", "recorded.speed=3.0", "--set", f'recorder.out="{out}"'],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
@@ -87,10 +91,10 @@ def test_failing_stage_exits_nonzero_naming_it(tmp_path):
                  "--set", "scene.height=24", "--out", bad, "--quiet")
     assert p.returncode == 0, p.stderr
     (bad / "rgb" / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken")
-    p = arborseg("run", "--set", f'recorded.path="{bad}"', "--set", f'recorder.out="{tmp_path / "o"}"')
+    p = arborseg("run", *REPLAY, "--set", f'recorded.path="{bad}"', "--set", f'recorder.out="{tmp_path / "o"}"')
     assert p.returncode == 1
     assert "stage 'recorded' failed" in p.stderr and "rgb/000002.png: truncated PNG" in p.stderr
-    p = arborseg("run", "--json", "--set", f'recorded.path="{bad}"', "--set", "recorded.skip_bad=true",
+    p = arborseg("run", "--json", *REPLAY, "--set", f'recorded.path="{bad}"', "--set", "recorded.skip_bad=true",
                  "--set", f'recorder.out="{tmp_path / "o2"}"')
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)

@@ -32,7 +32,7 @@ def scene_frame(k, width=32, height=24):
 
 def test_camera_that_dies_then_hangs_is_reopened_and_the_graph_resumes(tmp_path):
     out = tmp_path / "rec"
-    p = arborseg("run", "--json", "--set", "graph.source=flaky_scene", "--set", "graph.reopen=always",
+    p = arborseg("run", "--json", "--set", "graph.source=flaky_scene", "--set", "graph.stages=[]", "--set", "graph.reopen=always",
                  "--set", "graph.stall_s=0.5", "--set", 'graph.sinks=["recorder"]', "--set", f'recorder.out="{out}"',
                  "--set", "flaky_scene.frames=30", "--set", "flaky_scene.die_at=[5]",
                  "--set", "flaky_scene.stall_at=[12]", *SMALL, timeout=60)
@@ -51,7 +51,7 @@ def test_camera_that_dies_then_hangs_is_reopened_and_the_graph_resumes(tmp_path)
 
 
 def test_without_reopen_the_same_fault_stops_the_graph(tmp_path):
-    p = arborseg("run", "--set", "graph.source=flaky_scene", "--set", "graph.reopen=never",
+    p = arborseg("run", "--set", "graph.source=flaky_scene", "--set", "graph.stages=[]", "--set", "graph.reopen=never",
                  "--set", 'graph.sinks=["null"]', "--set", "flaky_scene.frames=30", "--set", "flaky_scene.die_at=[5]",
                  *SMALL, timeout=60)
     assert p.returncode == 1
@@ -64,7 +64,7 @@ def test_watchdog_pings_stop_during_a_hang_and_resume_after_the_reopen(tmp_path)
     sock.bind(path)
     sock.settimeout(0.2)
     env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="150000")
-    proc = subprocess.Popen([PY, "-m", "edge.cli.main", "run", "--quiet", "--set", "graph.source=flaky_scene",
+    proc = subprocess.Popen([PY, "-m", "edge.cli.main", "run", "--quiet", "--set", "graph.source=flaky_scene", "--set", "graph.stages=[]",
                              "--set", "graph.reopen=always", "--set", "graph.stall_s=0.8", "--set", 'graph.sinks=["null"]',
                              "--set", "flaky_scene.frames=40", "--set", "flaky_scene.fps=25",
                              "--set", "flaky_scene.stall_at=[15]", *SMALL], cwd=ROOT, env=env,
@@ -104,7 +104,8 @@ def test_corrupt_frames_in_a_recording_are_skipped_counted_and_reported(tmp_path
     lines[4] = lines[4][: len(lines[4]) // 2]  # frame 4's index line cut in half
     idx.write_text("\n".join(lines) + "\n")
     out = tmp_path / "out"
-    p = arborseg("run", "--set", f'recorded.path="{rec}"', "--set", "recorded.skip_bad=true",
+    p = arborseg("run", "--set", "graph.source=recorded", "--set", "graph.stages=[]", "--set", 'graph.sinks=["recorder"]',
+                 "--set", f'recorded.path="{rec}"', "--set", "recorded.skip_bad=true",
                  "--set", f'recorder.out="{out}"', "--set", "graph.mode=sequential")
     assert p.returncode == 0, p.stderr
     # reported: a warning naming each bad frame, and the count in the stats table

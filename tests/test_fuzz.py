@@ -237,7 +237,8 @@ def test_cli_run_with_a_bad_bundle_exits_2_with_one_line(good_bundle, tmp_path):
     b = copy_bundle(good_bundle, tmp_path)
     (b / "model.onnx").write_bytes(b"\x08\x07garbage")
     (b / "model.json").write_text('{"format": "arborseg-model-bundle", "version": "one"}')
-    p = arborseg("run", "--set", 'graph.stages=["infer"]', "--set", f'infer.bundle="{b}"', "--set", 'graph.sinks=["null"]')
+    p = arborseg("run", "--set", "graph.source=recorded", "--set", 'graph.stages=["infer"]', "--set", f'infer.bundle="{b}"',
+                 "--set", 'graph.sinks=["null"]')
     assert p.returncode == 2 and "Traceback" not in p.stderr and p.stderr.count("\n") == 1, p.stderr
     assert p.stderr.startswith(f"arborseg: error: infer: {b}/model.json: ")
 
@@ -333,7 +334,8 @@ def test_cli_run_on_a_damaged_recording_exits_with_one_line(good_recording, tmp_
         (r / "frames.jsonl").write_text('{"seq": "zero", "t_capture_ns": [], "t_wall_ns": 1, "rgb": 5, "depth": null}\n')
     else:
         (r / "rgb" / "000001.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 30)
-    p = arborseg("run", "--set", f'recorded.path="{r}"', "--set", 'graph.sinks=["null"]')
+    p = arborseg("run", "--set", "graph.source=recorded", "--set", "graph.stages=[]", "--set", f'recorded.path="{r}"',
+                 "--set", 'graph.sinks=["null"]')
     assert p.returncode in (1, 2) and "Traceback" not in p.stderr, p.stderr
     errors = [ln for ln in p.stderr.splitlines() if ln.startswith("arborseg: error: ")]
     assert len(errors) == 1 and str(r) in errors[0], p.stderr

@@ -55,7 +55,7 @@ def test_no_socket_is_a_no_op():
 def test_run_notifies_ready_watchdog_and_stopping(tmp_path):
     sock, path = listen(tmp_path)
     env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="200000")
-    p = subprocess.Popen([PY, "-m", "edge.cli.main", "run", "--quiet", "--set", "graph.source=scene", "--set", "scene.fps=20",
+    p = subprocess.Popen([PY, "-m", "edge.cli.main", "run", "--quiet", "--set", "graph.source=scene", "--set", "graph.stages=[]", "--set", "scene.fps=20",
                           "--set", "scene.frames=40", "--set", "scene.width=32", "--set", "scene.height=24",
                           "--set", 'graph.sinks=["null"]'], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     msgs = drain(sock, time.monotonic() + 4.0)

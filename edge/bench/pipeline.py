@@ -65,8 +65,15 @@ class PassThrough:
 
 def add_arguments(p) -> None:
     p.add_argument("--size", default="512x424", help="frame size WxH (default 512x424)")
-    p.add_argument("--frames", type=int, default=300, help="frames per measurement (default 300)")
+    p.add_argument("--frames", type=int, default=300, help="frames per runner measurement (default 300)")
     p.add_argument("--unique", type=int, default=8, help="distinct scene frames rendered (default 8)")
+    p.add_argument("--bundle", default="models/default",
+                   help="model bundle for the whole-graph measurement (default models/default; 'none' skips it)")
+    p.add_argument("--fps", type=float, default=30.0, help="camera rate of the whole-graph measurement (default 30)")
+    p.add_argument("--seconds", type=float, default=20.0, help="length of the whole-graph measurement (default 20)")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads of the infer stage (default 1)")
+    p.add_argument("--baseline-onnx", metavar="FILE",
+                   help="the paper's SegNet + HHA-net as ONNX (python -m training.paper_onnx FILE) to time in this run")
 
 
 def make_frames(w: int, h: int, n: int):
@@ -126,7 +133,7 @@ def run(args) -> dict:
         s = GraphRunner(g, GraphOptions(mode="threaded")).run()
     rec_sink = s["stages"]["recorder"]
     src = s["stages"]["recorded"]
-    return dict(
+    result = dict(
         name="pipeline",
         size=f"{w}x{h}",
         frames=s["frames"],
@@ -142,3 +149,96 @@ def run(args) -> dict:
         note="median_ms/p99_ms: capture->recorder-done latency of replay->recorder (queueing included); "
         "runner_overhead_*: per frame, source->3 pass-through stages->sink, time outside stage code",
     )
+    if args.bundle != "none" and Path(args.bundle).exists():
+        with tempfile.TemporaryDirectory() as tmp:
+            g = full_graph(frames, args.bundle, args.fps, args.seconds, args.threads, Path(tmp))
+        zen, inf = g["stages"]["zenoh"], g["stages"]["infer"]
+        result["replay_recorder"] = {k: result[k] for k in ("median_ms", "p99_ms", "fps")}
+        result.update(
+            graph="camera -> cleanup -> hha -> infer -> zenoh + mavlink + overlay",
+            bundle=args.bundle,
+            camera_fps=args.fps,
+            # the headline figures are now the whole graph's: capture -> published over zenoh
+            median_ms=zen["e2e_p50_ms"], p99_ms=zen["e2e_p99_ms"], fps=zen["fps"],
+            frames_published=zen["frames"], drops=g["drops"],
+            stage_p50_ms={n: s["p50_ms"] for n, s in g["stages"].items()},
+            stage_p99_ms={n: s["p99_ms"] for n, s in g["stages"].items()},
+            infer_threads=args.threads,
+        )
+        if args.baseline_onnx:
+            base = paper_baseline(args.baseline_onnx, (w, h))
+            result["paper_segnet_hha_ms"] = base["median_ms"]
+            result["ratio_paper_to_our_infer"] = base["median_ms"] / inf["p50_ms"]
+            result["ratio_paper_to_our_frame_period"] = base["median_ms"] * (zen["fps"] or 0) / 1000.0
+    return result
+
+
+# -- the whole graph with a model bundle --------------------------------------------------------
+def _free_port(kind=None) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, kind or socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tmp: Path) -> dict:
+    """frames -> cleanup -> hha -> infer -> zenoh + mavlink + overlay, paced like a camera.
+
+    A ground station (`arborseg subscribe`) runs in another process so the zenoh sink really
+    encodes and sends every stream; MAVLink goes to a UDP port on loopback.
+    """
+    import socket
+    import subprocess
+    import sys
+
+    from ..runner import Graph, GraphOptions, GraphRunner
+    from ..stages.cleanup import CleanupStage
+    from ..stages.hha import HhaConfig, HhaStage
+    from ..stages.infer import InferConfig, InferenceStage
+    from ..stages.mavlink_sink import MavlinkConfig, MavlinkSink
+    from ..stages.overlay import OverlayConfig, OverlaySink
+    from ..zenoh.publisher import ZenohConfig, ZenohPublisherSink
+
+    port = _free_port()
+    sub = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect", f"tcp/127.0.0.1:{port}",
+                            "--duration", str(seconds + 20), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        cleanup = CleanupStage(CleanupStage.Config())
+        zcfg = ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"], labels_from="pred", model_id="bench")
+        zcfg.validate()
+        mcfg = MavlinkConfig(url=f"udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}")
+        mcfg.validate()
+        src = MemorySource(frames, int(fps * seconds), fps=fps)
+        src.live = True
+        zen = ZenohPublisherSink(zcfg)
+        g = Graph(source=("camera", src),
+                  stages=[("cleanup", cleanup), ("hha", HhaStage(HhaConfig(bundle=bundle))),
+                          ("infer", InferenceStage(InferConfig(bundle=bundle, threads=threads)))],
+                  sinks=[("zenoh", zen), ("mavlink", MavlinkSink(mcfg)),
+                         ("overlay", OverlaySink(OverlayConfig(out=str(tmp / "overlay"))))])
+        runner = GraphRunner(g, GraphOptions(mode="threaded", policy="latest", queue_size=2))
+        # Let the subscriber find us before the clock starts: frames nobody receives are not encoded.
+        summary = runner.run()
+    finally:
+        sub.terminate()
+        try:
+            sub.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            sub.kill()
+    return summary
+
+
+def paper_baseline(onnx_path: str, size: tuple[int, int], repeat: int = 5) -> dict:
+    """Time the paper's SegNet + HHA-net (exported ONNX, any weights) in onnxruntime, 2 threads."""
+    from ..infer.session import create_session
+    from . import timings_ms
+
+    sess, _ = create_session(Path(onnx_path), ["CPUExecutionProvider"], threads=2)
+    w, h = size
+    feeds = {}
+    for i in sess.get_inputs():
+        shape = [d if isinstance(d, int) else {2: h, 3: w}.get(k, 1) for k, d in enumerate(i.shape)]
+        feeds[i.name] = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
+    t = timings_ms(lambda: sess.run(None, feeds), repeat=repeat, warmup=1)
+    return {"median_ms": float(np.median(t)), "n": int(t.size), "input_shape": [int(x) for x in feeds[next(iter(feeds))].shape]}
