@@ -179,3 +179,19 @@ def test_missing_plugins_give_clear_errors():
             depth_noise("kinect")
     with pytest.raises(ValueError, match="data.noise: unknown"):
         depth_noise("salt")
+
+
+def test_six_class_confusion_merges_into_wood_and_leaf():
+    import numpy as np
+
+    from training.metrics import merge_to_four, summarize
+
+    cm6 = np.zeros((6, 6), np.int64)
+    cm6[2, 3] = 10  # trunk predicted as branch: right in 4 classes
+    cm6[4, 4] = 5
+    cm6[4, 5] = 5   # twig as leaf: wrong in both
+    cm6[5, 5] = 20
+    cm6[0, 0] = 7
+    m = merge_to_four(cm6)
+    assert m.tolist() == [[7, 0, 0, 0], [0, 0, 0, 0], [0, 0, 15, 5], [0, 0, 0, 20]]
+    assert summarize(m, ["ground", "sky", "wood", "leaf"])["total_accuracy_tree"] == 35 / 40

@@ -69,6 +69,10 @@ def markdown(rep: dict) -> str:
         lines.append(f"{t['class']} recall by half-width: {bins}")
     for g, s in rep["groups"].items():
         lines.append(f"{g}: total accuracy {fmt(s['total_accuracy_tree'])}, mIoU {fmt(s['miou'])}")
+    if rep.get("merged_4class"):
+        m = rep["merged_4class"]
+        lines.append(f"4 classes (trunk+branch+twig = wood): total accuracy {fmt(m['total_accuracy_tree'])}, "
+                     f"wood {fmt(m['recall']['wood'])}, leaf {fmt(m['recall']['leaf'])}, mIoU {fmt(m['miou'])}")
     return "\n".join(lines)
 
 

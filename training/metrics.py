@@ -54,6 +54,18 @@ def nanmean(a) -> float:
     return float(a.mean()) if a.size else float("nan")
 
 
+SIX_NAMES = ["ground", "sky", "trunk", "branch", "twig", "leaf"]
+FOUR_NAMES = ["ground", "sky", "wood", "leaf"]
+_SIX_TO_FOUR = np.array([0, 1, 2, 2, 2, 3])
+
+
+def merge_to_four(cm6: np.ndarray) -> np.ndarray:
+    """Collapse a 6-class confusion matrix (gt rows, pred columns) into ground, sky, wood, leaf."""
+    m = np.zeros((4, 4), cm6.dtype)
+    np.add.at(m, (_SIX_TO_FOUR[:, None].repeat(6, 1), _SIX_TO_FOUR[None, :].repeat(6, 0)), cm6)
+    return m
+
+
 def tree_class_ids(names: list[str]) -> list[int]:
     return [i for i, n in enumerate(names) if n not in ("ground", "sky")]
 
@@ -180,4 +192,7 @@ class Evaluator:
             }
         out["groups"] = {g: summarize(cm, self.names) for g, cm in sorted(self.groups.items())}
         out["confusion"] = self.cm.tolist()
+        if list(self.names) == SIX_NAMES:
+            # The paper's 4-class case, read off the 6-class predictions: trunk, branch, twig -> wood.
+            out["merged_4class"] = summarize(merge_to_four(self.cm), FOUR_NAMES)
         return out
