@@ -165,6 +165,8 @@ def register_export(sub) -> None:
     p.add_argument("--int8", action="store_true", help="also write model.int8.onnx (static, calibrated on the "
                                                        "run's frames) and report accuracy delta and speed")
     p.add_argument("--bench", type=int, default=0, metavar="N", help="time N onnxruntime runs (2 threads)")
+    p.add_argument("--fp16-weights", action="store_true",
+                   help="store weights as float16 (half the file size; inference stays float32)")
     p.set_defaults(func=_export)
 
 
@@ -179,7 +181,7 @@ def _export(args) -> int:
     except ValueError:
         return _fail(f"--size: expected WxH such as 512x424, got {args.size!r}")
     try:
-        b = export(args.run, args.out, size, args.keep_scale, args.int8, args.bench)
+        b = export(args.run, args.out, size, args.keep_scale, args.int8, args.bench, fp16_weights=args.fp16_weights)
     except ValueError as exc:
         return _fail(str(exc))
     summary = {"bundle": args.out, "parity": b["parity"], "input_size": b["input_size"]}
@@ -187,6 +189,10 @@ def _export(args) -> int:
         if k in b:
             summary[k] = b[k]
     print(json.dumps(summary))
-    if b["parity"]["label_agreement"] < 0.999:
-        return _fail(f"parity: torch and onnxruntime labels agree on only {b['parity']['label_agreement']:.4%}")
+    # float16 weight storage rounds the weights, which flips near-tie pixels: it gets a looser bar,
+    # and its agreement is reported in model.json for the model at hand.
+    need = 0.99 if b.get("weights_storage", "").startswith("float16") else 0.999
+    if b["parity"]["label_agreement"] < need:
+        return _fail(f"parity: torch and onnxruntime labels agree on only {b['parity']['label_agreement']:.4%} "
+                     f"(needs {need:.1%})")
     return 0

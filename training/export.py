@@ -129,8 +129,36 @@ def real_inputs(run_meta: dict, cfg_path: Path, size, limit: int) -> list[tuple]
     return out
 
 
+def store_weights_fp16(onnx_path: Path) -> int:
+    """Store the float32 weights as float16 with a Cast back to float32 in front of each use.
+
+    Halves the file (the bundle ships in the repository); onnxruntime folds the Casts when the
+    session is built, so inference still runs in float32 and costs nothing more. Returns the
+    number of tensors converted.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    model = onnx.load(str(onnx_path))
+    g = model.graph
+    casts, n = [], 0
+    for init in list(g.initializer):
+        if init.data_type != TensorProto.FLOAT or len(init.dims) < 2:
+            continue  # biases and scalars stay as they are: tiny, and shape-carrying constants must not change
+        arr = numpy_helper.to_array(init)
+        half = numpy_helper.from_array(arr.astype(np.float16), init.name + "__fp16")
+        g.initializer.remove(init)
+        g.initializer.append(half)
+        casts.append(helper.make_node("Cast", [half.name], [init.name], to=TensorProto.FLOAT, name=init.name + "__cast"))
+        n += 1
+    for node in reversed(casts):
+        g.node.insert(0, node)
+    onnx.save(model, str(onnx_path))
+    return n
+
+
 def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool = False,
-           int8: bool = False, bench_repeat: int = 0, parity_frames: int = 4) -> dict:
+           int8: bool = False, bench_repeat: int = 0, parity_frames: int = 4, fp16_weights: bool = False) -> dict:
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     model, meta = load_model(run_dir)
     train_size = tuple(meta["train_size"])
@@ -143,6 +171,7 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
     with torch.no_grad():
         torch.onnx.export(net, example_inputs(meta, size), str(onnx_path), input_names=names,
                           output_names=["logits"], opset_version=OPSET, do_constant_folding=True, dynamo=False)
+    fp16_tensors = store_weights_fp16(onnx_path) if fp16_weights else 0
     sess = ort_session(onnx_path)
     frames = real_inputs(meta, run_dir / "config.toml", size, max(parity_frames, 8 if int8 else 0))
     inputs_list = [f[0] for f in frames[:parity_frames]] or [example_inputs(meta, size, s) for s in range(2)]
@@ -175,6 +204,8 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
         "source_commit": meta["source_commit"],
         "run": meta["run"],
         "opset": OPSET,
+        "weights_storage": "float16 (cast to float32 at load)" if fp16_weights else "float32",
+        "model_bytes": onnx_path.stat().st_size,
     }
     if bench_repeat:
         feeds = {n: t.numpy() for n, t in zip(names, inputs_list[0])}
