@@ -63,8 +63,13 @@ def test_overrides():
 
 
 def test_embedded_default_is_valid():
+    """The default graph is the full live pipeline on the bundled recording and the bundled model."""
     cfg = load_config()
-    assert cfg.graph.source == "recorded"
+    g = cfg.graph
+    assert (g.source, g.stages, g.sinks) == ("synthetic", ["cleanup", "hha", "infer"], ["zenoh", "mavlink", "overlay", "recorder"])
+    assert cfg.spec("zenoh").config.listen == ["tcp/127.0.0.1:7447"]
+    assert cfg.spec("mavlink").config.url == "udpout:127.0.0.1:14550"
+    assert cfg.spec("hha").config.bundle == cfg.spec("infer").config.bundle == "models/default"
 
 
 def test_validate_cli(tmp_path):

@@ -13,14 +13,19 @@ def register(sub) -> None:
     p.add_argument("--out", default="out/demo-recording", help="where the demo's recording goes (replaced)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.add_argument("--frames", type=int, help="stop after N frames")
-    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--duration", type=float, help="stop after S seconds (default: 10 s of the looped recording)")
     p.add_argument("--quiet", action="store_true")
     add_config_args(p)
     p.set_defaults(func=main)
 
 
 def main(args) -> int:
-    cfg = load_or_report(args.config, list(args.overrides) + [f'recorder.out="{args.out}"'])
+    overrides = [f'recorder.out="{args.out}"']
+    if args.frames is None and args.duration is None:
+        # The bundled recording is 48 frames (1.6 s at 30 Hz): loop it for a demo one can watch.
+        args.duration = 10.0
+        overrides.append("synthetic.loop=true")
+    cfg = load_or_report(args.config, overrides + list(args.overrides))
     if cfg is None:
         return 2
     src = cfg.spec(cfg.graph.source).config

@@ -1,0 +1,50 @@
+"""The bundled default model (models/default) on the bundled recording (data/demo), through the real graph.
+
+Floor: 0.75 total accuracy on tree pixels (trunk, branch, twig, leaf; the paper's measure). Why that number:
+the model reached 0.774 on the held-out test instances (six unseen trees, clean depth) and 0.82 on this
+recording with Kinect noise on (docs/results.md); data/demo is sassafras instance 0, a tree whose other
+viewpoints were in the training set, so it should not score below the held-out figure by much, and 0.75 is
+well above what a model that only knows leaves would get here (checked below as well).
+"""
+import json
+
+import numpy as np
+import pytest
+
+from edge.recording import RecordingReader
+
+from conftest import ROOT, arborseg
+
+BUNDLE = ROOT / "models" / "default"
+FLOOR = 0.75
+
+
+@pytest.mark.skipif(not (BUNDLE / "model.onnx").exists(), reason="models/default is not in this checkout")
+def test_default_model_on_the_bundled_recording(tmp_path):
+    p = arborseg("run", "--json", "--set", "graph.mode=sequential", "--set", 'graph.sinks=["recorder"]',
+                 "--set", f'recorder.out="{tmp_path / "rec"}"', timeout=300)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    n = len(RecordingReader(ROOT / "data/demo"))
+    assert s["frames"] == n and s["drops"] == 0
+    acc = s["quality"]["tree_accuracy"]
+    gt = np.concatenate([r.frame.gt_labels.ravel() for r in RecordingReader(ROOT / "data/demo")])
+    tree = gt[(gt >= 2) & (gt <= 5)]
+    only_leaf = float((tree == 5).mean())
+    assert acc >= FLOOR and acc > only_leaf + 0.05, (acc, only_leaf)
+    # the recorder kept the predictions next to the ground truth, and they are what was counted
+    rec = RecordingReader(tmp_path / "rec")
+    correct = total = 0
+    for r in rec:
+        t = (r.frame.gt_labels >= 2) & (r.frame.gt_labels <= 5)
+        correct += int((r.pred[t] == r.frame.gt_labels[t]).sum())
+        total += int(t.sum())
+    assert correct / total == pytest.approx(acc)
+
+
+def test_default_bundle_is_small_and_describes_itself():
+    meta = json.loads((BUNDLE / "model.json").read_text())
+    assert (BUNDLE / "model.onnx").stat().st_size + (BUNDLE / "model.json").stat().st_size <= 15 * 2**20
+    assert meta["architecture"]["arch"] == "edge_lite" and meta["architecture"]["schedule"] == "async"
+    assert meta["depth_encoding"]["name"] == "hha" and meta["classes"]["names"][5] == "leaf"
+    assert meta["parity"]["label_agreement"] >= 0.99
