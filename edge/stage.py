@@ -23,10 +23,6 @@ class StageContext:
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("arborseg"))
 
 
-class EndOfStream(Exception):
-    """Raised by nothing; sources return None from read() at the end."""
-
-
 @runtime_checkable
 class Source(Protocol):
     #: live sources (cameras) feed their edge with the 'latest' policy; replay with 'block'

@@ -25,8 +25,6 @@ CORE_VERBS = {
     "mavlink": ("edge.cli.mavlink_cmd", "MAVLink tools: monitor the hints a sink sends"),
     "doctor": ("edge.cli.doctor_cmd", "check a deployed box: libraries, cameras, model bundle, zenoh, MAVLink"),
 }
-# Core verbs that other issues add live in edge too; listed here as they land.
-EXTRA_CORE = {}
 
 
 def _plugin_verbs() -> dict[str, metadata.EntryPoint]:
@@ -47,7 +45,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"arborseg {__version__}")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = p.add_subparsers(dest="verb", metavar="VERB")
-    verbs = {**CORE_VERBS, **EXTRA_CORE}
+    verbs = CORE_VERBS
     plugins = _plugin_verbs()
     for name, (mod, helptext) in verbs.items():
         if only is None or only == name:
