@@ -57,13 +57,18 @@ def write_config(tmp_path, bundle):
     return cfg
 
 
-def test_doctor_on_this_machine_reports_libraries_and_no_cameras():
-    p = arborseg("doctor", timeout=60)
+def test_doctor_on_this_machine_reports_libraries_and_no_cameras(tmp_path):
+    # the foundation graph (replay -> recorder): no model, no network peers to check
+    cfg = tmp_path / "replay.toml"
+    rec = tmp_path / "rec"
+    cfg.write_text('[graph]\nsource = "recorded"\nsinks = ["recorder"]\n[recorded]\npath = "data/demo"\n'
+                   f'[recorder]\nout = "{rec}"\n')
+    p = arborseg("doctor", "--config", cfg, timeout=60)
     lines = report(p)
     assert lines and all(LINE.match(ln) for ln in lines), p.stdout
     # exit 1 exactly when a line FAILs
     assert p.returncode == (1 if any(ln.startswith("FAIL") for ln in lines) else 0), p.stdout
-    assert status_of(lines, "config", "default config: recorded -> [recorder]") == OK
+    assert status_of(lines, "config", f"{cfg}: recorded -> [recorder]") == OK
     for lib, dist in (("onnxruntime", "onnxruntime"), ("zenoh", "eclipse-zenoh"), ("pymavlink", "pymavlink"),
                       ("opencv", "opencv-python-headless")):
         assert status_of(lines, "library", f"{lib} {metadata.version(dist)} ({dist})") == OK
