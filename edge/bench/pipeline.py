@@ -126,7 +126,7 @@ def run(args) -> dict:
         rec = Path(tmp) / "in"
         with RecordingWriter(rec, frames[0].intrinsics) as wr:
             for i in range(args.frames):
-                # a fresh file per frame, as a real recording has
+                # rising seq numbers, as a real recording has
                 wr.write(dataclasses.replace(frames[i % len(frames)], seq=i))
         g = Graph(source=("recorded", RecordedSource(RecordedConfig(path=str(rec)))), stages=[],
                   sinks=[("recorder", RecorderSink(RecorderConfig(out=str(Path(tmp) / "out"))))])
@@ -218,7 +218,8 @@ def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tm
                   sinks=[("zenoh", zen), ("mavlink", MavlinkSink(mcfg)),
                          ("overlay", OverlaySink(OverlayConfig(out=str(tmp / "overlay"))))])
         runner = GraphRunner(g, GraphOptions(mode="threaded", policy="latest", queue_size=2))
-        # Let the subscriber find us before the clock starts: frames nobody receives are not encoded.
+        # The subscriber connects within ~0.5 s of open(); the few frames before that go unencoded
+        # (nobody listens), a negligible share of a 20 s run.
         summary = runner.run()
     finally:
         sub.terminate()
