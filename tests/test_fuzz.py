@@ -204,6 +204,7 @@ BUNDLE_PATHS = [("format",), ("version",), ("model_id",), ("run",), ("onnx",), (
 @example(path=("input_size", 0), value=float("inf"), delete=False)
 @example(path=("inputs", 0, "normalisation", "mean"), value=5, delete=False)
 @example(path=("depth_encoding", "ranges", "depth_max"), value="far", delete=False)
+@example(path=("depth_encoding", "name"), value=[], delete=False)
 @example(path=("classes", "palette", 0), value=None, delete=False)
 @example(path=("onnx",), value=["a"], delete=False)
 def test_fuzzed_model_json_gives_bundle_errors_only(good_bundle, path, value, delete):

@@ -141,7 +141,7 @@ def load_bundle(path: str | Path) -> ModelBundle:
         if not isinstance(de, dict):
             raise BundleError(f"{where}: depth_encoding: expected an object")
         name = de.get("name")
-        if name not in DEPTH_ENCODINGS:
+        if not isinstance(name, str) or name not in DEPTH_ENCODINGS:
             raise BundleError(f"{where}: depth_encoding.name: {name!r} is not an encoding this runtime computes "
                               f"(expected one of {', '.join(DEPTH_ENCODINGS)})")
         enc = DEPTH_ENCODINGS[name]

@@ -30,7 +30,8 @@ def create_session(onnx_path: Path, providers: list[str] | None = None, threads:
     try:
         sess = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=use)
     except Exception as exc:  # onnxruntime raises its own exception types for a bad file
-        raise BundleError(f"{onnx_path}: cannot load the ONNX model ({type(exc).__name__}: {str(exc)[:300]})") from None
+        detail = " ".join(str(exc).split())[:300]  # one line: onnxruntime's messages carry newlines
+        raise BundleError(f"{onnx_path}: cannot load the ONNX model ({type(exc).__name__}: {detail})") from None
     active = sess.get_providers()
     skipped = [p for p in wanted if p not in active]
     if skipped and skipped != ["CPUExecutionProvider"]:
