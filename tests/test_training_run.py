@@ -142,15 +142,18 @@ def _weights(path):
 
 
 @pytest.mark.slow
-def test_resume_reproduces_the_same_weights(toy, tmp_path):
+@pytest.mark.parametrize("how", ["killed", "extended"])
+def test_resume_reproduces_the_same_weights(toy, tmp_path, how):
     full = make(cfg_dict(toy, tmp_path, "straight", schedule={"epochs": 2}))
     Trainer(full, progress=False).run()
-    # the interrupted run: stops after epoch 0, then resumes
+    # the first run stops after epoch 0; then it resumes, asking for 2 epochs
     first = make(cfg_dict(toy, tmp_path, "resumed", schedule={"epochs": 1}))
     Trainer(first, progress=False).run()
     rd = tmp_path / "resumed"
-    (rd / "checkpoints" / "full-final.pt").unlink()  # as if killed before the phase ended
-    (rd / "model.pt").unlink()
+    if how == "killed":  # as if killed before the phase ended
+        (rd / "checkpoints" / "full-final.pt").unlink()
+        (rd / "model.pt").unlink()
+    # "extended": the phase had finished with 1 epoch; the new config asks for a second one
     cfg_path = tmp_path / "resumed.toml"
     cfg_path.write_text(to_toml(cfg_dict(toy, tmp_path, "resumed", schedule={"epochs": 2})))
     p = arborseg("train", cfg_path, "--no-progress", timeout=300)

@@ -216,7 +216,7 @@ class Trainer:
         for phase, epochs in phases_of(self.cfg):
             model = self.new_model(phase, done)
             final = self.ckpt(phase, "final")
-            if final.exists():
+            if final.exists() and self.phase_complete(phase, epochs):
                 model.load_state_dict(torch.load(final, map_location="cpu", weights_only=True)["model"])
                 done[phase] = model
                 continue
@@ -229,6 +229,17 @@ class Trainer:
                                                           if self.ddp_checksums else {})})
         self.barrier()
         return {"run_dir": str(self.run_dir), "final": final_report}
+
+    def phase_complete(self, phase: str, epochs: int) -> bool:
+        """A finished phase is trained further when the config now asks for more epochs than it has."""
+        last = self.ckpt(phase, "last")
+        if not last.exists():
+            return True
+        done_epochs = int(torch.load(last, map_location="cpu", weights_only=True)["epoch"]) + 1
+        if done_epochs < epochs:
+            log.info("phase %s has %d of %d epochs: training it further", phase, done_epochs, epochs)
+            return False
+        return True
 
     def barrier(self) -> None:
         if self.dist.world > 1:
