@@ -297,3 +297,65 @@ def test_hha_modules_stay_light():
             "print(any(m in sys.modules for m in ('torch', 'training', 'sim_sources')))")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.stdout.strip() == "False", p.stderr
+
+
+# -- HHA at a smaller working size (resolution = model | WxH) -----------------------------------------
+
+@pytest.mark.parametrize("small", [(48, 36), (40, 30)])  # integer ratio 2; 2.4 (approximate intrinsics)
+def test_decimated_depth_keeps_its_rays(small):
+    from edge.depth.resample import decimate, sample_index
+
+    intr = small_intr(96, 72)
+    pose = camera_pose(3.0, 0.0, 1.2, pitch=math.radians(-10))
+    depth, pts = plane_depth(intr, pose, wall_x=0.5)
+    d_s, i_s = decimate(depth, intr, *small)
+    assert d_s.shape == (small[1], small[0]) and i_s.shape == d_s.shape
+    rows, cols = sample_index(small[1], 72), sample_index(small[0], 96)
+    assert np.array_equal(d_s, depth[np.ix_(rows, cols)], equal_nan=True)  # samples, never averages
+    # the small camera's ray through (k, l) is the full camera's ray through the sampled pixel
+    k, l = np.meshgrid(np.arange(small[0]), np.arange(small[1]))
+    x_s, y_s = (k - i_s.cx) / i_s.fx, (l - i_s.cy) / i_s.fy
+    x_f, y_f = (cols[k] - intr.cx) / intr.fx, (rows[l] - intr.cy) / intr.fy
+    err_px = max(np.abs(x_s - x_f).max() * intr.fx, np.abs(y_s - y_f).max() * intr.fy)
+    if 96 % small[0] == 0:
+        assert err_px < 1e-9
+    else:
+        assert err_px <= 0.5
+    with pytest.raises(ValueError, match="within"):
+        decimate(depth, intr, 200, 10)
+
+
+def test_stage_resolution_computes_hha_small_and_replicates_it_to_frame_size():
+    from edge.depth.resample import decimate
+    from edge.infer.tensors import to_input
+
+    intr = small_intr(96, 72)
+    pose = camera_pose(3.0, 0.0, 1.2, pitch=math.radians(-10))
+    depth, _ = plane_depth(intr, pose, wall_x=0.5)
+    g = gravity_in_camera(pose)
+    s, _ = stage(encoding="normalized", resolution="48x36")
+    out = s.process(make_frame(intr, depth, gravity=g))
+    assert out.hha.shape == (72, 96, 3)
+    d_s, i_s = decimate(depth, intr, 48, 36)
+    small = hha(d_s, i_s, encoding="normalized", gravity=g)
+    # what the infer stage feeds the network (nearest to 48x36) is exactly the small HHA
+    fed = to_input(out.hha, 48, 36, [0, 0, 0], [1, 1, 1], nearest=True, scale=1.0)[0].transpose(1, 2, 0)
+    assert np.array_equal(fed.astype(np.uint8), small)
+    assert np.array_equal(out.hha[::2, ::2], small)
+    # and it differs from HHA at frame size (a 7x7 window there spans half the angle)
+    full = hha(depth, intr, encoding="normalized", gravity=g)
+    assert not np.array_equal(full[::2, ::2], small)
+
+
+def test_stage_resolution_config_errors():
+    from edge.config import ConfigError, build_dataclass
+    from edge.stages.hha import HhaConfig
+
+    with pytest.raises((ConfigError, ValueError), match="resolution.*needs bundle"):
+        build_dataclass("hha", HhaConfig, {"resolution": "model"}).validate()
+    with pytest.raises((ConfigError, ValueError), match="resolution.*WxH"):
+        build_dataclass("hha", HhaConfig, {"resolution": "big"}).validate()
+    s, _ = stage(resolution="200x100")
+    intr = small_intr(96, 72)
+    with pytest.raises(ValueError, match="larger than the 96x72 frame"):
+        s.process(make_frame(intr, np.full(intr.shape, 2.0)))

@@ -180,3 +180,45 @@ def test_fp16_weight_storage_halves_the_file_and_keeps_the_labels(runs, tmp_path
              "depth": g.standard_normal((1, 3, 37, 45)).astype(np.float32)}
     l32, l16 = ort_labels(s32, feeds), ort_labels(s16, feeds)
     assert (l32 == l16).mean() >= 0.99
+
+
+@pytest.mark.slow
+def test_int8_bundle_is_smaller_agrees_with_fp32_and_evaluates_in_onnxruntime(runs, tmp_path):
+    bundle = tmp_path / "int8"
+    # a barely trained net has near-tie logits everywhere: its INT8 accuracy delta is noise, so no bar here
+    p = arborseg("export", runs["edge_lite"], "--out", bundle, "--precision", "int8", "--max-int8-drop", "1",
+                 timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    meta = json.loads((bundle / "model.json").read_text())
+    assert meta["precision"] == "int8" and meta["weights_storage"].startswith("int8")
+    assert not (bundle / "model.int8.onnx").exists()  # the INT8 network IS model.onnx
+    import onnx
+
+    m = onnx.load(str(bundle / "model.onnx"))
+    ops = {n.op_type for n in m.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    assert meta["model_bytes"] == (bundle / "model.onnx").stat().st_size
+    q = meta["quantization"]
+    assert q["calibration_split"] == "train" and q["calibration_frames"] > 0
+    assert 0.0 <= q["label_agreement_with_fp32"] <= 1.0 and q["parity_fp32_onnx"]["label_agreement"] >= 0.999
+    # the edge runtime's session opens it (this toy run's stand-in HHA is no runtime encoding, so no load_bundle)
+    from edge.infer.session import create_session
+
+    sess, providers = create_session(bundle / "model.onnx", None, 1)
+    assert providers[-1] == "CPUExecutionProvider" and [i.name for i in sess.get_inputs()] == ["rgb", "depth"]
+    # eval --onnx scores the exported INT8 network with the same data and metrics as model.pt
+    a = arborseg("eval", runs["edge_lite"], "--json", "--out", tmp_path / "t.json", timeout=300)
+    b = arborseg("eval", runs["edge_lite"], "--json", "--onnx", bundle / "model.onnx", "--out", tmp_path / "o.json",
+                 timeout=300)
+    assert a.returncode == 0 and b.returncode == 0, b.stderr[-2000:]
+    ra, rb = json.loads(a.stdout), json.loads(b.stdout)
+    assert rb["model"].endswith("model.onnx") and ra["model"] == "model.pt"
+    assert np.asarray(rb["confusion"]).sum() == np.asarray(ra["confusion"]).sum()
+    assert abs(rb["pixel_accuracy"] - ra["pixel_accuracy"]) <= 1 - q["label_agreement_with_fp32"] + 0.02
+    bad = arborseg("eval", runs["edge_lite"], "--onnx", tmp_path / "missing.onnx")
+    assert bad.returncode == 2 and "missing.onnx: file not found" in bad.stderr
+    bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "x", "--precision", "int8", "--fp16-weights")
+    assert bad.returncode == 2 and "--fp16-weights" in bad.stderr
+    bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "y", "--precision", "int8", "--max-int8-drop",
+                   "-1", timeout=300)  # no quantization can gain accuracy beyond 100 %: the guard must fire
+    assert bad.returncode == 2 and "int8: quantization costs" in bad.stderr

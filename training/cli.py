@@ -138,6 +138,8 @@ def register_eval(sub) -> None:
     p.add_argument("--split", default="test", help="test (default), train or all")
     p.add_argument("--noise", help="depth noise for the evaluation (default: the run's data.eval_noise)")
     p.add_argument("--limit", type=int, default=0, help="at most N frames")
+    p.add_argument("--onnx", metavar="MODEL.onnx", help="evaluate this exported network (e.g. a bundle's "
+                   "model.onnx, INT8 or not) in onnxruntime instead of the run's model.pt; same data and metrics")
     p.add_argument("--json", action="store_true", help="print the full report as one JSON object")
     p.add_argument("--out", help="write the report here (default RUN/eval.json)")
     p.set_defaults(func=_eval)
@@ -147,7 +149,8 @@ def _eval(args) -> int:
     from .evaluate import evaluate, markdown, write
 
     try:
-        rep = evaluate(args.run, args.data, args.split, args.noise, limit=args.limit, progress=not args.json)
+        rep = evaluate(args.run, args.data, args.split, args.noise, limit=args.limit, progress=not args.json,
+                       onnx=args.onnx)
     except ValueError as exc:
         return _fail(str(exc))
     write(rep, Path(args.out) if args.out else Path(args.run) / "eval.json")
@@ -164,6 +167,12 @@ def register_export(sub) -> None:
     p.add_argument("--keep-scale", action="store_true", help="run the network at --size itself")
     p.add_argument("--int8", action="store_true", help="also write model.int8.onnx (static, calibrated on the "
                                                        "run's frames) and report accuracy delta and speed")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "int8"],
+                   help="int8: model.onnx is the static INT8 network (calibrated on training frames; about 2x "
+                        "faster on a CPU with VNNI, a third of the float32 size)")
+    p.add_argument("--max-int8-drop", type=float, default=0.01, metavar="FRACTION",
+                   help="with --precision int8: fail when INT8 loses more pixel accuracy than this on test "
+                        "frames (default 0.01)")
     p.add_argument("--bench", type=int, default=0, metavar="N", help="time N onnxruntime runs (2 threads)")
     p.add_argument("--fp16-weights", action="store_true",
                    help="store weights as float16 (half the file size; inference stays float32)")
@@ -181,17 +190,31 @@ def _export(args) -> int:
     except ValueError:
         return _fail(f"--size: expected WxH such as 512x424, got {args.size!r}")
     try:
-        b = export(args.run, args.out, size, args.keep_scale, args.int8, args.bench, fp16_weights=args.fp16_weights)
+        b = export(args.run, args.out, size, args.keep_scale, args.int8, args.bench, fp16_weights=args.fp16_weights,
+                   precision=args.precision)
     except ValueError as exc:
         return _fail(str(exc))
     summary = {"bundle": args.out, "parity": b["parity"], "input_size": b["input_size"]}
-    for k in ("speed", "int8"):
+    for k in ("speed", "int8", "quantization"):
         if k in b:
             summary[k] = b[k]
     print(json.dumps(summary))
     # float16 weight storage rounds the weights, which flips near-tie pixels: it gets a looser bar,
     # and its agreement is reported in model.json for the model at hand.
-    need = 0.99 if b.get("weights_storage", "").startswith("float16") else 0.999
+    storage = b.get("weights_storage", "")
+    if storage.startswith("int8"):
+        # The exported graph is checked before quantization (the float32 bar); INT8 is an
+        # approximation whose cost is measured on test frames and must stay within --max-int8-drop.
+        q = b["quantization"]
+        agree = q["parity_fp32_onnx"]["label_agreement"]
+        if agree < 0.999:
+            return _fail(f"parity: torch and the float32 ONNX graph agree on only {agree:.4%} (needs 99.9%)")
+        drop = -(q["accuracy_delta"] or 0.0)
+        if drop > args.max_int8_drop:
+            return _fail(f"int8: quantization costs {drop:.2%} of pixel accuracy on {q['compared_on']} "
+                         f"(--max-int8-drop {args.max_int8_drop:.2%}); ship --precision fp32 instead")
+        return 0
+    need = 0.99 if storage.startswith("float16") else 0.999
     if b["parity"]["label_agreement"] < need:
         return _fail(f"parity: torch and onnxruntime labels agree on only {b['parity']['label_agreement']:.4%} "
                      f"(needs {need:.1%})")

@@ -16,11 +16,44 @@ from .metrics import Evaluator
 from .train import load_model
 
 
+def onnx_predictor(path: str | Path, names: list[str], size: tuple[int, int]):
+    """predict(rgb, depth) -> labels (N, H, W) from an exported network in onnxruntime (batch 1 each)."""
+    from .export import ort_session
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"--onnx: {p}: file not found")
+    sess = ort_session(p)
+    want = [i.name for i in sess.get_inputs()]
+    if sorted(want) != sorted(names):
+        raise ValueError(f"--onnx: {p} takes inputs {want}, the run's model takes {names}")
+    shape = list(sess.get_inputs()[0].shape[2:])
+    if shape != [size[1], size[0]]:
+        raise ValueError(f"--onnx: {p} takes {shape[1]}x{shape[0]} inputs; the evaluation data is "
+                         f"{size[0]}x{size[1]} (export the bundle at the training size to evaluate it)")
+
+    def predict(rgb, depth):
+        out = []
+        for k in range(rgb.shape[0]):
+            feeds = {"rgb": rgb[k:k + 1].numpy()} | ({"depth": depth[k:k + 1].numpy()} if "depth" in names else {})
+            out.append(sess.run(None, feeds)[0].argmax(1)[0])
+        return np.stack(out)
+
+    return predict
+
+
 def evaluate(run_dir: str | Path, data: str | None = None, which: str = "test", noise: str | None = None,
-             batch_size: int = 4, limit: int = 0, encoder=None, progress: bool = False) -> dict:
+             batch_size: int = 4, limit: int = 0, encoder=None, progress: bool = False,
+             onnx: str | Path | None = None) -> dict:
+    """Metrics of the run's model (or, with ``onnx``, of an exported network) on a split of the data."""
     run_dir = Path(run_dir)
     cfg = config_mod.load(run_dir / "config.toml")
     model, meta = load_model(run_dir)
+    if onnx is not None:
+        predict = onnx_predictor(onnx, list(meta["inputs"]), (cfg.data.width, cfg.data.height))
+    else:
+        def predict(rgb, depth):
+            return model(rgb, depth).argmax(1).numpy()
     refs, readers = index_frames(data or cfg.data.root)
     if which not in ("test", "train", "all"):
         raise ValueError(f"--split: expected test, train or all, got {which!r}")
@@ -44,12 +77,13 @@ def evaluate(run_dir: str | Path, data: str | None = None, which: str = "test", 
 
     with torch.no_grad():
         for batch in tqdm(DataLoader(ds, batch_size), desc="eval", disable=not progress, unit="batch"):
-            pred = model(batch["rgb"], batch["depth"]).argmax(1).numpy().astype(np.uint8)
+            pred = predict(batch["rgb"], batch["depth"]).astype(np.uint8)
             for k, i in enumerate(batch["index"].tolist()):
                 group = "in_species" if chosen[i].species in train_species else "out_of_species"
                 ev.add(batch["labels"][k].numpy().astype(np.uint8), pred[k], group)
     rep = ev.report()
-    rep.update({"run": meta["run"], "data": str(data or cfg.data.root), "split": which, "noise": noise_name})
+    rep.update({"run": meta["run"], "data": str(data or cfg.data.root), "split": which, "noise": noise_name,
+                "model": str(onnx) if onnx is not None else "model.pt"})
     return rep
 
 

@@ -102,8 +102,12 @@ def bench(sess, inputs: dict, repeat: int = 30, warmup: int = 3) -> dict:
     return {"median_ms": med, "p99_ms": float(np.percentile(a, 99)), "fps": 1000 / med, "n": repeat}
 
 
-def real_inputs(run_meta: dict, cfg_path: Path, size, limit: int) -> list[tuple]:
-    """Normalised test frames of the run's own data (parity and calibration on real content)."""
+def real_inputs(run_meta: dict, cfg_path: Path, size, limit: int, which: str = "test") -> list[tuple]:
+    """Normalised frames of the run's own data (parity and calibration on real content).
+
+    ``which``: test or train split. The ``limit`` frames are spread evenly over the split, so
+    they cover every species and tree instead of the first tree's first frames.
+    """
     from . import config as config_mod
     from .data import SampleConfig, index_frames, prepare, split
     from .dataset import to_tensors
@@ -114,11 +118,14 @@ def real_inputs(run_meta: dict, cfg_path: Path, size, limit: int) -> list[tuple]
         refs, readers = index_frames(cfg.data.root)
     except (ValueError, OSError):
         return []
-    _, test = split(refs, cfg.split)
+    train, test = split(refs, cfg.split)
+    pool = (train if which == "train" else test) or refs
+    if limit and len(pool) > limit:
+        pool = [pool[i] for i in np.linspace(0, len(pool) - 1, limit).round().astype(int)]
     enc = depth_encoder(cfg.depth_encoding) if cfg.depth_encoding else None
     n = run_meta["normalisation"]
     out = []
-    for r in (test or refs)[:limit]:
+    for r in pool[:limit]:
         frame = readers[r.recording].load(r.index).frame
         s = prepare(frame, SampleConfig(size[0], size[1], cfg.data.num_classes), enc, None,
                     np.random.default_rng(0))
@@ -157,8 +164,21 @@ def store_weights_fp16(onnx_path: Path) -> int:
     return n
 
 
+PRECISIONS = ("fp32", "int8")
+CALIBRATION_FRAMES = 32
+
+
 def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool = False,
-           int8: bool = False, bench_repeat: int = 0, parity_frames: int = 4, fp16_weights: bool = False) -> dict:
+           int8: bool = False, bench_repeat: int = 0, parity_frames: int = 4, fp16_weights: bool = False,
+           precision: str = "fp32") -> dict:
+    """Write the bundle. precision int8: model.onnx is the static-INT8 network (about half the
+    size of float16 storage and ~2x faster on a CPU with VNNI); its agreement with torch and
+    with the float32 network is in model.json. ``int8`` instead adds model.int8.onnx beside
+    a float model, for comparison."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"--precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "int8" and fp16_weights:
+        raise ValueError("--precision int8 stores int8 weights; --fp16-weights does not apply")
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     model, meta = load_model(run_dir)
     train_size = tuple(meta["train_size"])
@@ -172,9 +192,18 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
         torch.onnx.export(net, example_inputs(meta, size), str(onnx_path), input_names=names,
                           output_names=["logits"], opset_version=OPSET, do_constant_folding=True, dynamo=False)
     fp16_tensors = store_weights_fp16(onnx_path) if fp16_weights else 0
-    sess = ort_session(onnx_path)
-    frames = real_inputs(meta, run_dir / "config.toml", size, max(parity_frames, 8 if int8 else 0))
+    frames = real_inputs(meta, run_dir / "config.toml", size, max(parity_frames, 8 if int8 or precision == "int8" else 0))
     inputs_list = [f[0] for f in frames[:parity_frames]] or [example_inputs(meta, size, s) for s in range(2)]
+    quant = None
+    if int8 or precision == "int8":
+        calib = real_inputs(meta, run_dir / "config.toml", size, CALIBRATION_FRAMES, which="train")
+        int8_path = out_dir / "model.int8.onnx"
+        quant = quantize(onnx_path, int8_path, calib, frames, names, bench_repeat)
+        if precision == "int8":
+            quant["parity_fp32_onnx"] = parity(net, ort_session(onnx_path), inputs_list, names)
+            int8_path.replace(onnx_path)
+            quant["file"] = onnx_path.name
+    sess = ort_session(onnx_path)
     par = parity(net, sess, inputs_list, names)
     w, h = size
     c = meta["depth_encoding"]["channels"]
@@ -204,29 +233,32 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
         "source_commit": meta["source_commit"],
         "run": meta["run"],
         "opset": OPSET,
-        "weights_storage": "float16 (cast to float32 at load)" if fp16_weights else "float32",
+        "precision": precision,
+        "weights_storage": ("int8 (static QDQ: per-channel int8 weights, uint8 activations)" if precision == "int8"
+                            else "float16 (cast to float32 at load)" if fp16_weights else "float32"),
         "model_bytes": onnx_path.stat().st_size,
     }
     if bench_repeat:
         feeds = {n: t.numpy() for n, t in zip(names, inputs_list[0])}
         bundle["speed"] = {"onnxruntime_cpu_2_threads": bench(sess, feeds, bench_repeat)}
-    if int8:
-        bundle["int8"] = quantize(onnx_path, out_dir / "model.int8.onnx", frames, names, bench_repeat)
+    if quant is not None:
+        bundle["int8" if precision == "fp32" else "quantization"] = quant
     (out_dir / "model.json").write_text(json.dumps(bundle, indent=1))
     return bundle
 
 
-def quantize(fp32_path: Path, int8_path: Path, frames: list, names: list[str], bench_repeat: int) -> dict:
-    """Static INT8 (QDQ, per-channel weights) calibrated on the run's frames; accuracy vs fp32."""
+def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, names: list[str],
+             bench_repeat: int) -> dict:
+    """Static INT8 (QDQ, per-channel weights) calibrated on training frames; accuracy vs fp32 on test frames."""
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    if not frames:
-        raise ValueError("--int8: calibration needs the run's data (data.root in its config.toml) to exist")
+    if not calibration or not frames:
+        raise ValueError("int8: calibration needs the run's data (data.root in its config.toml) to exist")
 
     class Reader(CalibrationDataReader):
         def __init__(self):
-            self.it = iter([{n: t.numpy() for n, t in zip(names, f[0])} for f in frames])
+            self.it = iter([{n: t.numpy() for n, t in zip(names, f[0])} for f in calibration])
 
         def get_next(self):
             return next(self.it, None)
@@ -237,17 +269,23 @@ def quantize(fp32_path: Path, int8_path: Path, frames: list, names: list[str], b
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
     pre.unlink(missing_ok=True)
     s32, s8 = ort_session(fp32_path), ort_session(int8_path)
-    acc = {}
+    acc, preds = {}, {}
     for tag, s in (("fp32", s32), ("int8", s8)):
         ok = n = 0
+        preds[tag] = []
         for ins, labels in frames:
             pred = s.run(["logits"], {k: t.numpy() for k, t in zip(names, ins)})[0].argmax(1)[0]
+            preds[tag].append(pred)
             valid = labels != 255
             ok += int((pred[valid] == labels[valid]).sum())
             n += int(valid.sum())
         acc[tag] = ok / n if n else None
-    out = {"file": int8_path.name, "calibration_frames": len(frames), "pixel_accuracy": acc,
-           "accuracy_delta": (acc["int8"] - acc["fp32"]) if n else None}
+    same = sum(int((a == b).sum()) for a, b in zip(preds["fp32"], preds["int8"]))
+    total = sum(a.size for a in preds["fp32"])
+    out = {"file": int8_path.name, "calibration_frames": len(calibration), "calibration_split": "train",
+           "compared_on": f"{len(frames)} test frames", "pixel_accuracy": acc,
+           "accuracy_delta": (acc["int8"] - acc["fp32"]) if n else None,
+           "label_agreement_with_fp32": same / total if total else None}
     if bench_repeat:
         feeds = {k: t.numpy() for k, t in zip(names, frames[0][0])}
         out["speed_fp32"] = bench(s32, feeds, bench_repeat)

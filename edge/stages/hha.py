@@ -4,6 +4,12 @@ Gravity comes from the frame (IMU, simulator) when it has one; otherwise it is e
 from the depth. When that fails (too few valid pixels) the stage falls back to the last
 gravity it used, or to the configured one, and counts it (``hha_gravity_fallback``).
 A frame without any valid depth gets an all-zero HHA and the flag ``hha_all_invalid``.
+
+``resolution`` picks the size HHA is computed at: the frame's, the model's input size
+(``model``, with ``bundle``: a quarter of the work at 512x424 -> 256x212, and what the
+network was trained on), or ``WxH``. Depth is decimated (nearest, with exact intrinsics,
+edge.depth.resample) and the HHA image is replicated back to frame size, so frame.hha
+keeps the frame's shape and a nearest downsample to the model's size returns it exactly.
 """
 from __future__ import annotations
 
@@ -15,6 +21,7 @@ import numpy as np
 
 from ..depth.gravity import GravityEstimateError
 from ..depth.hha import ENCODINGS, HhaRanges, compute_hha
+from ..depth.resample import decimate, upsample_nearest
 from ..frame import Frame
 from ..stage import StageContext
 
@@ -41,6 +48,8 @@ class HhaConfig:
     angle_max: float = 180.0
     #: fewest normals for a gravity estimate
     min_gravity_normals: int = 500
+    #: compute HHA at: frame (its size) | model (the bundle's input size; needs bundle) | WxH
+    resolution: str = "frame"
 
     def validate(self) -> None:
         if self.encoding not in ENCODINGS:
@@ -52,6 +61,19 @@ class HhaConfig:
             raise ValueError(f"fallback_gravity: expected a non-zero [gx, gy, gz], got {self.fallback_gravity}")
         if not self.ranges_file:
             self.ranges()
+        if self.resolution == "model" and not self.bundle:
+            raise ValueError("resolution: 'model' needs bundle = the model bundle whose input size to use")
+        if self.resolution not in ("frame", "model"):
+            self.fixed_size()
+
+    def fixed_size(self) -> tuple[int, int]:
+        try:
+            w, h = (int(v) for v in self.resolution.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"resolution: expected frame, model or WxH (e.g. 256x212), got {self.resolution!r}") from None
+        if w < 8 or h < 8:
+            raise ValueError(f"resolution: {w}x{h} is too small (at least 8x8)")
+        return w, h
 
     def ranges(self) -> HhaRanges:
         if self.ranges_file:
@@ -90,6 +112,11 @@ class HhaStage:
             self.encoding = b.depth_encoding
             if b.depth_ranges is not None:
                 self.rng = HhaRanges.from_dict(b.depth_ranges)
+        self.work_size = None  # (width, height) or None = the frame's
+        if self.cfg.resolution == "model":
+            self.work_size = (b.width, b.height)
+        elif self.cfg.resolution != "frame":
+            self.work_size = self.cfg.fixed_size()
         g = np.asarray(self.cfg.fallback_gravity, np.float64)
         self.last_gravity = g / np.linalg.norm(g)
 
@@ -100,13 +127,20 @@ class HhaStage:
         flags = set()
         kw = dict(encoding=self.encoding, camera_height=height, ranges=self.rng,
                   min_gravity_normals=self.cfg.min_gravity_normals)
+        intr = frame.intrinsics
+        h, w = frame.shape
+        ws = self.work_size
+        if ws is not None and (ws[0] > w or ws[1] > h):
+            raise ValueError(f"hha.resolution: {ws[0]}x{ws[1]} is larger than the {w}x{h} frame")
+        if ws is not None and ws != (w, h):
+            depth, intr = decimate(depth, intr, *ws)
         try:
-            res = compute_hha(depth, frame.intrinsics, gravity=gravity, **kw)
+            res = compute_hha(depth, intr, gravity=gravity, **kw)
         except GravityEstimateError as exc:
             self.ctx.count("hha_gravity_fallback", 1)
             self.ctx.log.debug("hha: %s; using the last gravity", exc)
             flags.add("hha_gravity_fallback")
-            res = compute_hha(depth, frame.intrinsics, gravity=self.last_gravity, **kw)
+            res = compute_hha(depth, intr, gravity=self.last_gravity, **kw)
         if res.all_invalid:
             self.ctx.count("hha_all_invalid", 1)
             flags.add("hha_all_invalid")
@@ -114,7 +148,7 @@ class HhaStage:
             if res.gravity_estimated:
                 self.ctx.count("hha_gravity_estimated", 1)
             self.last_gravity = res.gravity
-        return frame.derive(hha=res.image, flags=flags)
+        return frame.derive(hha=upsample_nearest(res.image, w, h), flags=flags)
 
     def close(self) -> None:
         pass
