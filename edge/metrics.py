@@ -34,10 +34,15 @@ class StageMetrics:
     counters: dict[str, int] = field(default_factory=dict)
     # sinks only: capture -> this sink done
     e2e_ns: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=WINDOW))
+    # CPU time of the stage's own thread per call: wall time well above it means the stage
+    # waited for a core (or the GIL), not that its work got slower
+    cpu_ns: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=WINDOW))
 
-    def record(self, start_ns: int, end_ns: int) -> None:
+    def record(self, start_ns: int, end_ns: int, cpu_ns: int | None = None) -> None:
         self.frames += 1
         self.latency_ns.append(end_ns - start_ns)
+        if cpu_ns is not None:
+            self.cpu_ns.append(cpu_ns)
         if self.first_ns is None:
             self.first_ns = end_ns
         self.last_ns = end_ns
@@ -98,6 +103,7 @@ class GraphMetrics:
                     "dropped_by_stage": m.dropped_by_stage,
                     "p50_ms": percentile_ms(m.latency_ns, 50),
                     "p99_ms": percentile_ms(m.latency_ns, 99),
+                    "cpu_p50_ms": percentile_ms(m.cpu_ns, 50),
                     "fps": m.fps(),
                     "counters": dict(m.counters),
                 }
@@ -147,12 +153,13 @@ def format_table(summary: dict) -> str:
     def f(x, fmt="{:.2f}"):
         return "-" if x is None else fmt.format(x)
 
-    rows = [("stage", "kind", "frames", "p50 ms", "p99 ms", "fps", "notes")]
+    rows = [("stage", "kind", "frames", "p50 ms", "p99 ms", "cpu p50 ms", "fps", "notes")]
     for name, s in summary["stages"].items():
         notes = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items()))
         if s["dropped_by_stage"]:
             notes = (notes + ", " if notes else "") + f"filtered={s['dropped_by_stage']}"
-        rows.append((name, s["kind"], str(s["frames"]), f(s["p50_ms"]), f(s["p99_ms"]), f(s["fps"], "{:.1f}"), notes))
+        rows.append((name, s["kind"], str(s["frames"]), f(s["p50_ms"]), f(s["p99_ms"]), f(s.get("cpu_p50_ms")),
+                     f(s["fps"], "{:.1f}"), notes))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))

@@ -155,16 +155,16 @@ class GraphRunner:
         frame = source.read()
         if frame is not None:
             t1 = time.monotonic_ns()
-            self.metrics.stages[name].record(t, t1)
+            self.metrics.stages[name].record(t, t1)  # no CPU time: a paced source mostly waits
             frame.marks[name] = (t, t1)
         return frame
 
     def _process(self, name: str, stage: Stage, frame: Frame) -> Frame | None:
-        t = time.monotonic_ns()
+        t, c = time.monotonic_ns(), time.thread_time_ns()
         out = stage.process(frame)
         t1 = time.monotonic_ns()
         sm = self.metrics.stages[name]
-        sm.record(t, t1)
+        sm.record(t, t1, time.thread_time_ns() - c)
         if out is None:
             sm.dropped_by_stage += 1
         else:
@@ -172,10 +172,10 @@ class GraphRunner:
         return out
 
     def _consume(self, name: str, sink: Sink, frame: Frame) -> None:
-        t = time.monotonic_ns()
+        t, c = time.monotonic_ns(), time.thread_time_ns()
         sink.consume(frame)
         t1 = time.monotonic_ns()
-        self.metrics.stages[name].record(t, t1)
+        self.metrics.stages[name].record(t, t1, time.thread_time_ns() - c)
         self.metrics.sink_done(name, frame.t_capture_ns, t1)
 
     # -- sequential ------------------------------------------------------------------

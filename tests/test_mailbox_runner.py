@@ -184,3 +184,24 @@ def test_stage_counters_reach_the_summary(frame_factory):
     g = Graph(("src", ListSource([frame_factory(i) for i in range(3)])), [("c", Counting(0))], [("out", Collect())])
     s = GraphRunner(g, GraphOptions(mode="sequential")).run()
     assert s["stages"]["c"]["counters"] == {"fallback": 6}
+
+
+class Spin(Slow):
+    """Burns CPU for ``s`` seconds of its thread's CPU time."""
+
+    def process(self, f):
+        end = time.thread_time() + self.s
+        while time.thread_time() < end:
+            pass
+        return f
+
+
+@pytest.mark.parametrize("mode", ["threaded", "sequential"])
+def test_runner_reports_cpu_time_of_each_stage_apart_from_wall_time(frame_factory, mode):
+    frames = [frame_factory(i) for i in range(8)]
+    g = Graph(("src", ListSource(frames)), [("sleeps", Slow(0.02)), ("spins", Spin(0.01))], [("out", Collect())])
+    st = GraphRunner(g, GraphOptions(mode=mode, queue_size=2)).run()["stages"]
+    # waiting costs wall time but no CPU; working costs both
+    assert st["sleeps"]["p50_ms"] >= 20.0 and st["sleeps"]["cpu_p50_ms"] < 5.0
+    assert st["spins"]["cpu_p50_ms"] >= 10.0 and st["spins"]["p50_ms"] >= st["spins"]["cpu_p50_ms"] - 0.5
+    assert st["out"]["cpu_p50_ms"] is not None and st["src"]["cpu_p50_ms"] is None

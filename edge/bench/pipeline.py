@@ -72,6 +72,8 @@ def add_arguments(p) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="camera rate of the whole-graph measurement (default 30)")
     p.add_argument("--seconds", type=float, default=20.0, help="length of the whole-graph measurement (default 20)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads of the infer stage (default 1)")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE", dest="overrides",
+                   help="override the shipped config of the whole-graph measurement (e.g. graph.queue_size=2)")
     p.add_argument("--baseline-onnx", metavar="FILE",
                    help="the paper's SegNet + HHA-net as ONNX (python -m training.paper_onnx FILE) to time in this run")
 
@@ -151,7 +153,7 @@ def run(args) -> dict:
     )
     if args.bundle != "none" and Path(args.bundle).exists():
         with tempfile.TemporaryDirectory() as tmp:
-            g = full_graph(frames, args.bundle, args.fps, args.seconds, args.threads, Path(tmp))
+            g = full_graph(frames, args.bundle, args.fps, args.seconds, args.threads, Path(tmp), args.overrides)
         zen, inf = g["stages"]["zenoh"], g["stages"]["infer"]
         result["replay_recorder"] = {k: result[k] for k in ("median_ms", "p99_ms", "fps")}
         result.update(
@@ -163,7 +165,10 @@ def run(args) -> dict:
             frames_published=zen["frames"], drops=g["drops"],
             stage_p50_ms={n: s["p50_ms"] for n, s in g["stages"].items()},
             stage_p99_ms={n: s["p99_ms"] for n, s in g["stages"].items()},
+            stage_cpu_p50_ms={n: s["cpu_p50_ms"] for n, s in g["stages"].items() if s["cpu_p50_ms"] is not None},
             infer_threads=args.threads,
+            graph_options=g["graph_options"],
+            overrides=args.overrides,
         )
         if args.baseline_onnx:
             base = paper_baseline(args.baseline_onnx, (w, h))
@@ -182,42 +187,43 @@ def _free_port(kind=None) -> int:
         return s.getsockname()[1]
 
 
-def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tmp: Path) -> dict:
-    """frames -> cleanup -> hha -> infer -> zenoh + mavlink + overlay, paced like a camera.
+def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tmp: Path,
+               overrides: list[str] | None = None) -> dict:
+    """The shipped graph (edge/default.toml: cleanup -> hha -> infer -> zenoh + mavlink +
+    overlay, its graph options included) with only the source swapped for a camera paced at
+    ``fps``, as replay swaps only the source. The recorder sink is left out (a benchmark
+    should not fill the disk).
 
     A ground station (`arborseg subscribe`) runs in another process so the zenoh sink really
     encodes and sends every stream; MAVLink goes to a UDP port on loopback.
     """
+    import dataclasses
     import socket
     import subprocess
     import sys
 
+    from ..config import instantiate, load_config
     from ..runner import Graph, GraphOptions, GraphRunner
-    from ..stages.cleanup import CleanupStage
-    from ..stages.hha import HhaConfig, HhaStage
-    from ..stages.infer import InferConfig, InferenceStage
-    from ..stages.mavlink_sink import MavlinkConfig, MavlinkSink
-    from ..stages.overlay import OverlayConfig, OverlaySink
-    from ..zenoh.publisher import ZenohConfig, ZenohPublisherSink
 
     port = _free_port()
+    cfg = load_config(None, [
+        f'zenoh.listen=["tcp/127.0.0.1:{port}"]', 'zenoh.model_id="bench"',
+        f'mavlink.url="udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"',
+        f'overlay.out="{tmp / "overlay"}"', 'graph.sinks=["zenoh", "mavlink", "overlay"]',
+        f'hha.bundle="{bundle}"', f'infer.bundle="{bundle}"', f"infer.threads={threads}",
+    ] + list(overrides or []))
+    shipped = instantiate(cfg)
+    src = MemorySource(frames, int(fps * seconds), fps=fps)
+    src.live = True
+    g = Graph(source=("camera", src), stages=shipped.stages, sinks=shipped.sinks)
+    gc = cfg.graph
+    # the policy a live camera gets under graph.policy = auto
+    policy = "latest" if gc.policy == "auto" else gc.policy
+    opts = GraphOptions(mode=gc.mode, policy=policy, queue_size=gc.queue_size, drain_timeout_s=gc.drain_timeout_s)
     sub = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect", f"tcp/127.0.0.1:{port}",
                             "--duration", str(seconds + 20), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        cleanup = CleanupStage(CleanupStage.Config())
-        zcfg = ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"], labels_from="pred", model_id="bench")
-        zcfg.validate()
-        mcfg = MavlinkConfig(url=f"udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}")
-        mcfg.validate()
-        src = MemorySource(frames, int(fps * seconds), fps=fps)
-        src.live = True
-        zen = ZenohPublisherSink(zcfg)
-        g = Graph(source=("camera", src),
-                  stages=[("cleanup", cleanup), ("hha", HhaStage(HhaConfig(bundle=bundle))),
-                          ("infer", InferenceStage(InferConfig(bundle=bundle, threads=threads)))],
-                  sinks=[("zenoh", zen), ("mavlink", MavlinkSink(mcfg)),
-                         ("overlay", OverlaySink(OverlayConfig(out=str(tmp / "overlay"))))])
-        runner = GraphRunner(g, GraphOptions(mode="threaded", policy="latest", queue_size=2))
+        runner = GraphRunner(g, opts)
         # The subscriber connects within ~0.5 s of open(); the few frames before that go unencoded
         # (nobody listens), a negligible share of a 20 s run.
         summary = runner.run()
@@ -227,6 +233,7 @@ def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tm
             sub.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             sub.kill()
+    summary["graph_options"] = dataclasses.asdict(opts)
     return summary
 
 

@@ -88,6 +88,16 @@ class InferenceStage:
             ctx.count("provider_fallback", 1)
             ctx.log.warning("%s not available; running on %s", wanted[0], self.providers[0])
         self.names = self.bundle.classes.names
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One run on zeros before the first frame: onnxruntime allocates its buffers and
+        picks kernels on the first run (several times a normal run), which would otherwise
+        land on the first camera frame as a latency spike."""
+        b = self.bundle
+        inputs = [b.rgb] + ([b.depth] if b.depth is not None else [])
+        feeds = {i.name: np.zeros([1, i.channels, b.height, b.width], np.float32) for i in inputs}
+        self.session.run([b.output_name], feeds)
 
     def process(self, frame: Frame) -> Frame:
         b = self.bundle

@@ -1,6 +1,7 @@
 """Pure numpy: what the publisher derives from a frame before it encodes anything."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..classes import ClassTable
@@ -19,12 +20,14 @@ def masked_depth_mm(depth_m: np.ndarray, labels: np.ndarray, remove: tuple[int, 
     """
     if depth_m.shape != labels.shape:
         raise ValueError(f"masked_depth: depth is {depth_m.shape} but labels are {labels.shape} (HxW must match)")
-    d = np.asarray(depth_m, dtype=np.float64) * DEPTH_SCALE
-    valid = np.isfinite(d) & (d > 0) & (d < 65535.5)
-    if remove:
-        valid &= ~np.isin(labels, np.asarray(remove, np.uint8))
-    out = np.zeros(d.shape, np.uint16)
-    out[valid] = np.rint(d[valid]).astype(np.uint16)
+    d = np.multiply(depth_m, DEPTH_SCALE, dtype=np.float64)
+    keep = (d > 0) & (d < 65535.5)  # False for NaN too
+    for c in remove:
+        keep &= labels != c
+    np.rint(d, out=d)
+    with np.errstate(invalid="ignore"):  # NaN / out-of-range casts are zeroed by ``keep`` just below
+        out = d.astype(np.uint16)
+    out *= keep  # whole-array passes: ~10x faster than gathering the kept pixels
     return out
 
 
@@ -32,11 +35,12 @@ def overlay(rgb: np.ndarray, labels: np.ndarray, table: ClassTable, alpha: float
     """RGB image with the class colours blended in at ``alpha`` (void pixels keep the image)."""
     if rgb.shape[:2] != labels.shape:
         raise ValueError(f"overlay: rgb is {rgb.shape[:2]} but labels are {labels.shape} (HxW must match)")
-    colours = table.colorize(labels).astype(np.float32)
-    base = rgb.astype(np.float32)
-    known = (labels < len(table.names))[..., None]
-    mixed = np.where(known, (1.0 - alpha) * base + alpha * colours, base)
-    return np.clip(np.rint(mixed), 0, 255).astype(np.uint8)
+    rgb = np.ascontiguousarray(rgb)
+    mixed = cv2.addWeighted(rgb, 1.0 - alpha, table.colorize(labels), alpha, 0.0)  # uint8, rounded, saturated
+    void = labels >= len(table.names)
+    if void.any():  # a model's labels never are; ground truth may be
+        np.copyto(mixed, rgb, where=void[..., None])
+    return mixed
 
 
 def class_fractions(labels: np.ndarray, table: ClassTable) -> dict[str, float]:
