@@ -11,7 +11,9 @@ Three steps, each a pure function:
    - ``ha``: the normalized depth and angle channels only, for when height is unknown.
 Channel order is R = disparity/depth, G = height, B = angle, as in the reference PNGs.
 
-Two numeric paths: ``gupta`` (and ``exact=True``) is float64 and reproduces the reference;
+Two numeric paths: ``gupta`` (and ``exact=True``) is float64 and reproduces the reference
+(``gupta`` runs on compiled numba kernels, :mod:`edge.depth.hha_numba`, when numba is
+installed, and on the numpy/cv2 code below otherwise; both give the same uint8);
 ``normalized`` and ``ha`` default to the float32 path of :mod:`edge.depth.hha_float32`,
 several times faster and within one uint8 level of the exact path.
 
@@ -151,14 +153,21 @@ def _check_gravity(gravity) -> np.ndarray | None:
 
 
 def estimate_gravity(depth_m: np.ndarray, intrinsics: Intrinsics, *, missing: np.ndarray | None = None,
-                     min_normals: int = MIN_GRAVITY_NORMALS) -> np.ndarray:
+                     min_normals: int = MIN_GRAVITY_NORMALS, backend: str = "auto") -> np.ndarray:
     """Gravity (unit vector, camera frame, pointing down) by the reference's 45-then-15 degree scheme.
 
     Uses the normals of 21x21 plane fits. Raises GravityEstimateError when fewer than
-    ``min_normals`` pixels have a normal (sparse or empty depth).
+    ``min_normals`` pixels have a normal (sparse or empty depth). backend: see :func:`hha`.
     """
+    from .hha_numba import use_numba
+
     d = check_depth_input(depth_m, intrinsics)
-    z_cm, valid = _normals_input(d, _check_missing(missing, intrinsics.shape))
+    missing = _check_missing(missing, intrinsics.shape)
+    if use_numba(backend):
+        from . import hha_numba
+
+        return hha_numba.estimate_gravity(d, intrinsics, missing, min_normals)
+    z_cm, valid = _normals_input(d, missing)
     return _estimate_from(z_cm, valid, intrinsics, min_normals)
 
 
@@ -275,15 +284,22 @@ def encode_normalized(geo: HhaGeometry, ranges: HhaRanges, channels: str = "hha"
 def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
                 camera_height: float | None = None, ranges: HhaRanges | None = None,
                 missing: np.ndarray | None = None,
-                min_gravity_normals: int = MIN_GRAVITY_NORMALS, exact: bool = False) -> HhaResult:
+                min_gravity_normals: int = MIN_GRAVITY_NORMALS, exact: bool = False,
+                backend: str = "auto", workspace=None) -> HhaResult:
     """:func:`hha` with what a stage needs to know: the gravity used, whether it was estimated,
     whether the frame had no valid depth at all. Raises GravityEstimateError when gravity
     is not given and cannot be estimated.
 
     ``normalized`` and ``ha`` take the float32 path (:mod:`edge.depth.hha_float32`) unless
-    ``exact``; ``gupta`` is always the exact, reference-compatible float64 path."""
+    ``exact``; ``gupta`` is always the exact, reference-compatible float64 path, on the
+    compiled kernels of :mod:`edge.depth.hha_numba` when numba is there (``backend``).
+    workspace: an :class:`edge.depth.hha_numba.Workspace` to reuse scratch buffers across
+    calls (what a stage does); without one each call allocates its own."""
+    from .hha_numba import use_numba
+
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
+    compiled = use_numba(backend)
     if ranges is not None and not isinstance(ranges, HhaRanges):
         ranges = HhaRanges.from_dict(ranges)
     d = _checked_depth(depth_m, intrinsics)
@@ -293,6 +309,16 @@ def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = 
                                 ranges or HhaRanges(), _check_missing(missing, intrinsics.shape),
                                 min_gravity_normals)
     d = d.astype(np.float64, copy=False)
+    if encoding == "gupta" and compiled:
+        from .hha_numba import gupta_image
+
+        g = _check_gravity(gravity)
+        img, g, estimated, empty = gupta_image(d, intrinsics, g, camera_height,
+                                               _check_missing(missing, intrinsics.shape),
+                                               min_gravity_normals, workspace)
+        if empty:
+            return HhaResult(img, g, all_invalid=True, notes=["no valid depth"])
+        return HhaResult(img, g, gravity_estimated=estimated)
     if not np.any(np.isfinite(d) & (d > 0)):
         return HhaResult(np.zeros(intrinsics.shape + (channels,), np.uint8), _check_gravity(gravity),
                          all_invalid=True, notes=["no valid depth"])
@@ -307,7 +333,8 @@ def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = 
 
 def hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta", gravity=None,
         camera_height: float | None = None, ranges: HhaRanges | None = None,
-        missing: np.ndarray | None = None, exact: bool = False) -> np.ndarray:
+        missing: np.ndarray | None = None, exact: bool = False, backend: str = "auto",
+        workspace=None) -> np.ndarray:
     """HHA (HxWx3 uint8; HxWx2 for ``ha``) of depth in metres (float32/float64, NaN invalid).
 
     gravity: unit vector in the camera frame pointing down (estimated when None);
@@ -315,10 +342,14 @@ def hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta",
     the camera, instead of the reference's lowest-point rule); missing: bool mask of
     pixels whose depth was filled in (the reference's raw == 0), excluded from normals;
     exact: compute ``normalized`` / ``ha`` in float64 like ``gupta`` (slower; the default
-    float32 path agrees to within the tolerances of tests/test_hha_fast.py).
+    float32 path agrees to within the tolerances of tests/test_hha_fast.py);
+    backend: for ``gupta``, "auto" (compiled numba kernels when numba is importable and the
+    environment variable ARBORSEG_NO_NUMBA is unset), "numba" or "numpy" (the numpy/cv2
+    code; same uint8 output); workspace: see :func:`compute_hha`.
     """
     return compute_hha(depth_m, intrinsics, encoding=encoding, gravity=gravity, camera_height=camera_height,
-                       ranges=ranges, missing=missing, exact=exact).image
+                       ranges=ranges, missing=missing, exact=exact, backend=backend,
+                       workspace=workspace).image
 
 
 def _compute_float32(d: np.ndarray, intrinsics: Intrinsics, encoding: str, g: np.ndarray | None,

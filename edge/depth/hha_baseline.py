@@ -18,6 +18,22 @@ def _box(x, r):
     return cv2.boxFilter(x, -1, (2 * r + 1, 2 * r + 1), normalize=False, borderType=cv2.BORDER_CONSTANT)
 
 
+def collinear_windows(valid: np.ndarray, r: int) -> np.ndarray:
+    """Windows whose valid samples are collinear (one sample, a row, column or diagonal line):
+    the normal matrix of their pixel offsets (dx, dy, 1) is singular. Integer sums, exact."""
+    m = valid.astype(np.float64)
+    ramp = np.arange(-r, r + 1, dtype=np.float64)
+    ones = np.ones(2 * r + 1)
+
+    def s(kx, ky):
+        return np.rint(cv2.sepFilter2D(m, -1, kx, ky, borderType=cv2.BORDER_CONSTANT))
+
+    n, sx, sy = s(ones, ones), s(ramp, ones), s(ones, ramp)
+    sxx, syy, sxy = s(ramp * ramp, ones), s(ones, ramp * ramp), s(ramp, ramp)
+    det = sxx * (syy * n - sy * sy) - sxy * (sxy * n - sy * sx) + sx * (sxy * sy - syy * sx)
+    return (det == 0) & (n > 0)
+
+
 def normals_baseline(z_cm: np.ndarray, valid: np.ndarray, intr: Intrinsics, r: int) -> np.ndarray:
     h, w = z_cm.shape
     cc, rr = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -44,6 +60,7 @@ def normals_baseline(z_cm: np.ndarray, valid: np.ndarray, intr: Intrinsics, r: i
         np.stack([a01 * a12 - a02 * a11, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01], -1),
     ], -2)
     n = np.einsum("...ij,...j->...i", adj, atb)
+    n[collinear_windows(valid, r)] = 0.0  # no plane through collinear samples (-> NaN, as empty windows)
     with np.errstate(invalid="ignore", divide="ignore"):
         n = n / np.linalg.norm(n, axis=-1, keepdims=True)
     sz = np.where(n[..., 2] < 0, -1.0, 1.0)

@@ -106,6 +106,7 @@ def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_fill
         al = c00 * bx + c01 * by + c02 * b1
         be = c01 * bx + c11 * by + c12 * b1
         ga = c02 * bx + c12 * by + c22 * b1
+        _singular_windows(sxx, sxy, sx, c00, c01, c02, al, be, ga)
         # Orientation: the reference flips by sign(n_z), then by sign(n . P) (sign 0 -> +1).
         # n . P = Z * (a*u + b*v + c) = Z * gamma at the window centre, so with Z > 0 the net
         # rule is "flip where gamma < 0"; a point at the origin (Z = 0) keeps sign(n_z).
@@ -122,6 +123,21 @@ def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_fill
         fb[idx] = be
         fg[idx] = ga
     return alpha, beta, gamma
+
+
+def _singular_windows(sxx, sxy, sx, c00, c01, c02, al, be, ga) -> None:
+    """No normal (0 -> NaN) where the window's samples are collinear: one sample, or a row,
+    column or diagonal line of them next to a hole. The normal matrix is singular there (its
+    integer determinant is exactly 0): in exact arithmetic the adjugate solve gives 0, i.e. the
+    reference's "no normal"; in floating point it gives a rounding residue whose direction and
+    whether it is exactly 0 depend on summation order (MATLAB, the port and any two
+    implementations differ). Such a sliver carries no surface orientation, and its residue
+    normals bias the gravity estimate (measured: 4e-4 rad on the bench scene, from one-pixel
+    rows of ground at the horizon). The compiled path (edge.depth._kernels) applies the same
+    rule, so both agree on these pixels."""
+    sing = np.flatnonzero(sxx * c00 + sxy * c01 + sx * c02 == 0)  # exact: integers < 2^53
+    for x in (al, be, ga):
+        x[sing] = 0.0
 
 
 @dataclass(frozen=True)
