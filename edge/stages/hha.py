@@ -92,6 +92,14 @@ class HhaStage:
                 self.rng = HhaRanges.from_dict(b.depth_ranges)
         g = np.asarray(self.cfg.fallback_gravity, np.float64)
         self.last_gravity = g / np.linalg.norm(g)
+        self.workspace = None
+        if self.encoding == "gupta":
+            from ..depth import hha_numba
+
+            self.workspace = hha_numba.Workspace()  # scratch buffers reused frame to frame
+            if hha_numba.numba_available():
+                # compile (first run on a machine) or load the cached kernels now, not on frame 1
+                ctx.log.debug("hha: numba kernels ready in %.2f s", hha_numba.warm_up())
 
     def process(self, frame: Frame) -> Frame:
         depth = frame.depth_clean if frame.depth_clean is not None else frame.depth
@@ -99,7 +107,7 @@ class HhaStage:
         height = frame.camera_height if self.cfg.use_camera_height else None
         flags = set()
         kw = dict(encoding=self.encoding, camera_height=height, ranges=self.rng,
-                  min_gravity_normals=self.cfg.min_gravity_normals)
+                  min_gravity_normals=self.cfg.min_gravity_normals, workspace=self.workspace)
         try:
             res = compute_hha(depth, frame.intrinsics, gravity=gravity, **kw)
         except GravityEstimateError as exc:
