@@ -35,23 +35,23 @@ _OPTS = dict(cache=True, nogil=True, error_model="numpy")
 
 
 @njit(**_OPTS)
-def prepare(depth_m, missing, use_missing, z_cm, inv, valid, filled):
-    """z_cm = 100 * depth where finite and > 0 else 0; valid = z_cm > 0 and not missing;
-    inv = 1/z_cm where valid else 0; filled = z_cm > 0. Returns the number of valid pixels."""
+def prepare(depth_m, missing, use_missing, inv, valid, filled):
+    """filled = depth finite and > 0; valid = filled and not missing; inv = 1/z_cm where valid
+    (z_cm = 100 * depth), else 0. Returns (number valid, number filled)."""
     h, w = depth_m.shape
     n_valid = 0
+    n_filled = 0
     for r in range(h):
         for c in range(w):
             d = depth_m[r, c]
             ok = d > 0.0 and d < np.inf  # NaN compares false
-            z = d * 100.0 if ok else 0.0
-            z_cm[r, c] = z
             filled[r, c] = ok
             v = ok and not (use_missing and missing[r, c])
             valid[r, c] = v
-            inv[r, c] = 1.0 / z if v else 0.0
+            inv[r, c] = 1.0 / (d * 100.0) if v else 0.0
             n_valid += v
-    return n_valid
+            n_filled += ok
+    return n_valid, n_filled
 
 
 @njit(**_OPTS)
@@ -363,16 +363,22 @@ def angle_cosines(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, g, 
 
 
 @njit(**_OPTS)
-def encode_channels(z_cm, angle_rad, u_c, v_r, r01, r11, r21, camera_height_cm, use_camera_height,
+def _z_cm(d):
+    """Camera depth in cm, 0 where the depth is invalid (as hha._normals_input)."""
+    return d * 100.0 if (d > 0.0 and d < np.inf) else 0.0
+
+
+@njit(**_OPTS)
+def encode_channels(depth_m, angle_rad, u_c, v_r, r01, r11, r21, camera_height_cm, use_camera_height,
                     floor_if_above, floor_fallback, out):
     """out[..., 0] = uint8(31000 / max(Z, 100)), out[..., 1] = uint8(height in cm),
-    out[..., 2] = uint8(degrees(angle) + 38).
+    out[..., 2] = uint8(degrees(angle) + 38); Z = depth in cm, 0 where invalid.
 
     height = -Z (R01 u + R11 v + R21) (camera frame rotated to gravity), plus the camera
     height when given, else minus the lowest point (or the virtual floor when the lowest
     point is above ``floor_if_above``). Returns the floor used (NaN with a camera height).
     """
-    h, w = z_cm.shape
+    h, w = depth_m.shape
     to_deg = 180.0 / math.pi  # np.degrees multiplies by this constant
     floor = 0.0
     if not use_camera_height:
@@ -380,14 +386,14 @@ def encode_channels(z_cm, angle_rad, u_c, v_r, r01, r11, r21, camera_height_cm, 
         for r in range(h):
             row_f = r11 * v_r[r] + r21
             for c in range(w):
-                hh = -(z_cm[r, c] * (r01 * u_c[c] + row_f))
+                hh = -(_z_cm(depth_m[r, c]) * (r01 * u_c[c] + row_f))
                 floor = min(floor, hh)
         if floor > floor_if_above:
             floor = floor_fallback
     for r in range(h):
         row_f = r11 * v_r[r] + r21
         for c in range(w):
-            z = z_cm[r, c]
+            z = _z_cm(depth_m[r, c])
             hh = -(z * (r01 * u_c[c] + row_f))
             out[r, c, 0] = _u8(31000.0 / max(z, 100.0))
             out[r, c, 1] = _u8(hh + camera_height_cm if use_camera_height else hh - floor)

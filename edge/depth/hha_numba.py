@@ -79,7 +79,7 @@ def _gamma_scale(radius: int) -> float:
 class Workspace:
     """Scratch buffers of the compiled path, kept from one frame to the next.
 
-    About 15 MB per 640x480 frame; allocated afresh each frame, glibc hands them back to
+    About 10 MB per 640x480 frame; allocated afresh each frame, glibc hands them back to
     the OS at the end of the call and the next frame page-faults them in again (~2,000
     faults, several ms on a small machine). A stage or a benchmark holds one Workspace and
     passes it to every call; one workspace serves one thread at a time.
@@ -89,10 +89,12 @@ class Workspace:
         self._buffers: dict[str, np.ndarray] = {}
 
     def get(self, name: str, shape: tuple[int, ...], dtype=np.float64) -> np.ndarray:
+        """A C-contiguous buffer of that shape; its storage grows, never shrinks."""
+        n = math.prod(shape)
         a = self._buffers.get(name)
-        if a is None or a.shape != shape or a.dtype != np.dtype(dtype):
-            a = self._buffers[name] = np.empty(shape, dtype)
-        return a
+        if a is None or a.size < n or a.dtype != np.dtype(dtype):
+            a = self._buffers[name] = np.empty(n, dtype)
+        return a[:n].reshape(shape)
 
 
 class _Prepared:
@@ -102,15 +104,14 @@ class _Prepared:
         K = _kernels()
         h, w = depth_m.shape
         self.ws = ws
-        self.z_cm = ws.get("z_cm", (h, w))
+        self.depth_m = np.ascontiguousarray(depth_m, np.float64)
         self.inv = ws.get("inv", (h, w))
         self.valid = ws.get("valid", (h, w), bool)
         self.filled = ws.get("filled", (h, w), bool)
         use_missing = missing is not None
         m = np.ascontiguousarray(missing, bool) if use_missing else np.zeros((1, 1), bool)
-        self.n_valid = int(K.prepare(np.ascontiguousarray(depth_m, np.float64), m, use_missing,
-                                     self.z_cm, self.inv, self.valid, self.filled))
-        self.n_filled = self.n_valid if missing is None else int(np.count_nonzero(self.filled))
+        n_valid, n_filled = K.prepare(self.depth_m, m, use_missing, self.inv, self.valid, self.filled)
+        self.n_valid, self.n_filled = int(n_valid), int(n_filled)
         self.u_c = (np.arange(w, dtype=np.float64) - intr.cx) / intr.fx
         self.v_r = (np.arange(h, dtype=np.float64) - intr.cy) / intr.fy
         self.fx, self.fy = float(intr.fx), float(intr.fy)
@@ -144,11 +145,8 @@ def gravity_from_compact_normals(nx: np.ndarray, ny: np.ndarray, nz: np.ndarray,
     candidate changed class would reproduce the previous g, so the stage ends there."""
     K = _kernels()
     ws = workspace or Workspace()
-    n = nx.shape[0]
     g = np.array(start, np.float64)
-    cx, cy, cz = (ws.get(name, (n,)) for name in ("cand_x", "cand_y", "cand_z"))
-    cls = ws.get("cand_class", (n,), np.int8)
-    near = ws.get("near", (n,), np.uint8)
+    near = ws.get("near", (k,), np.uint8)
     fixed = np.zeros(6)
     acc = np.zeros(6)
     # classified exactly in float64 here; the margin covers |n| = 1 +- rounding
@@ -161,9 +159,11 @@ def gravity_from_compact_normals(nx: np.ndarray, ny: np.ndarray, nz: np.ndarray,
             fresh = g_ref is None or float(np.linalg.norm(g - g_ref)) > band
             if fresh:
                 g_ref = g.copy()
-                K.gravity_split(nx, ny, nz, k, g_ref, cos_t, sin_t, test_band, fixed, near)
-                m = int(K.gravity_candidates(nx, ny, nz, k, near, cx, cy, cz))
-                cls[:m] = 2  # no class yet
+                m = int(K.gravity_split(nx, ny, nz, k, g_ref, cos_t, sin_t, test_band, fixed, near))
+                cx, cy, cz = (ws.get(name, (m,)) for name in ("cand_x", "cand_y", "cand_z"))
+                K.gravity_candidates(nx, ny, nz, k, near, cx, cy, cz)
+                cls = ws.get("cand_class", (m,), np.int8)
+                cls[:] = 2  # no class yet
             changed = K.gravity_candidate_pass(cx, cy, cz, m, g, cos_t, sin_t, cls, acc)
             if not changed and not fresh:
                 break  # same classes -> same A -> same g for the rest of this stage
@@ -195,13 +195,13 @@ def gupta_image(depth_m: np.ndarray, intr: Intrinsics, gravity: np.ndarray | Non
     estimated = gravity is None
     g = _estimate(p, min_normals) if estimated else np.asarray(gravity, np.float64)
     K = _kernels()
-    angle = ws.get("angle", (h, w))
+    angle = ws.get("nx", (h, w))  # the 21x21 normals are done with: reuse their storage
     K.angle_cosines(*p.fit_args(ANGLE_RADIUS), g, angle)
     np.arccos(angle, out=angle)
     r = rotation_to_gravity(g)
     use_h = camera_height is not None
     out = np.empty((h, w, 3), np.uint8)  # the caller keeps it: never a workspace buffer
-    K.encode_channels(p.z_cm, angle, p.u_c, p.v_r, float(r[0, 1]), float(r[1, 1]), float(r[2, 1]),
+    K.encode_channels(p.depth_m, angle, p.u_c, p.v_r, float(r[0, 1]), float(r[1, 1]), float(r[2, 1]),
                       100.0 * float(camera_height) if use_h else 0.0, use_h,
                       FLOOR_FALLBACK_CM[0], FLOOR_FALLBACK_CM[1], out)
     return out, g, estimated, False
