@@ -23,8 +23,8 @@ from edge.depth.normals import plane_normals
 from edge.frame import Frame, FrameError, Intrinsics
 from edge.synthetic import camera_pose, gravity_in_camera, render
 
-pytest.importorskip("numba", reason="numba is not installed: the compiled path cannot be compared")
-
+needs_numba = pytest.mark.skipif(not hha_numba.numba_available(),
+                                 reason="numba not importable or ARBORSEG_NO_NUMBA set: no compiled path to compare")
 REF = SHARED / "reference" / "hha"
 needs_ref = pytest.mark.skipif(not REF.is_dir(), reason=f"reference HHA frames not found at {REF}")
 
@@ -43,6 +43,7 @@ def tree_scene(w=160, h=120, pitch_deg=15.0):
     return intr, depth, gravity_in_camera(pose)
 
 
+@needs_numba
 @needs_ref
 @pytest.mark.parametrize("folder,scale,masked", [("nyu_640x480", 10000.0, False), ("nyu_640x480", 10000.0, True),
                                                   ("nyu_560x425", 1000.0, False), ("nyu_560x425", 1000.0, True)])
@@ -65,6 +66,7 @@ def test_reference_frames_identical_to_numpy_path(folder, scale, masked):
     assert np.abs(g_np - g_nb).max() < 1e-12 and np.abs(g_nb - a.gravity).max() == 0.0
 
 
+@needs_numba
 @pytest.mark.parametrize("pitch_deg", [10.0, 20.0])
 def test_synthetic_scene_with_holes_identical_to_numpy_path(pitch_deg):
     intr, depth, g_true = tree_scene(pitch_deg=pitch_deg)
@@ -86,6 +88,7 @@ def test_synthetic_scene_with_holes_identical_to_numpy_path(pitch_deg):
     assert math.degrees(math.acos(min(1.0, float(a.gravity @ g_true)))) < 1.0
 
 
+@needs_numba
 def test_float32_input_tiny_frames_and_windows_larger_than_the_image():
     """A floor seen by a camera pitched 30 degrees down, with dropouts (random depth would
     leave gravity ill-posed: even the plain reference scheme then depends on rounding)."""
@@ -102,6 +105,7 @@ def test_float32_input_tiny_frames_and_windows_larger_than_the_image():
         assert np.abs(a.gravity - n_floor).max() < 1e-6  # the floor's normal is "down"
 
 
+@needs_numba
 def test_collinear_samples_give_no_normal_in_both_paths():
     """One valid row between holes: every 7x7 window that sees only that row has collinear
     samples, so no plane and no normal (angle 180 -> 218), as an empty window."""
@@ -119,6 +123,7 @@ def test_collinear_samples_give_no_normal_in_both_paths():
         assert (res.image[2, 5:35, 2] < 218).all()
 
 
+@needs_numba
 def test_all_invalid_and_too_sparse_behave_as_numpy_path():
     intr, depth, g = tree_scene(64, 48)
     for backend in ("numba", "numpy"):
@@ -132,6 +137,7 @@ def test_all_invalid_and_too_sparse_behave_as_numpy_path():
             compute_hha(depth, intr, encoding="gupta", backend=backend, missing=np.zeros((4, 4), bool))
 
 
+@needs_numba
 def test_workspace_reuse_across_shapes_gives_fresh_results():
     ws = hha_numba.Workspace()
     scenes = [tree_scene(96, 72, 12.0), tree_scene(64, 48, 18.0), tree_scene(96, 72, 16.0)]
@@ -146,6 +152,7 @@ def test_workspace_reuse_across_shapes_gives_fresh_results():
     assert np.array_equal(first, keep)
 
 
+@needs_numba
 def test_backend_argument_and_environment_switch():
     from edge.bench.hha import scene_depth
 
@@ -175,6 +182,7 @@ def test_numba_stays_out_of_light_imports_and_help():
     assert p.stdout.strip().splitlines()[-1] == "LIGHT", p.stdout + p.stderr
 
 
+@needs_numba
 def test_stage_with_gupta_holds_a_workspace_and_matches_hha():
     from edge.config import build_dataclass
     from edge.stage import StageContext

@@ -1,6 +1,6 @@
 """Compiled (numba) kernels of the exact ``gupta`` HHA path: float64, one thread.
 
-Imported only on first use (edge.depth.hha_fused imports it inside a function), never by
+Imported only on first use (edge.depth.hha_numba imports it inside a function), never by
 ``import edge`` or ``arborseg run --help``: importing numba costs time and the companion
 computer may not have it; the numpy/cv2 code in normals.py, gravity.py and hha.py stays the
 fallback and the test oracle.
@@ -17,12 +17,16 @@ reference frame (measured), so the uint8 output is the numpy path's.
   int64, so they are exact; a column or window whose count drops to 0 has its float sums
   reset to exactly 0, so an empty window gives the NaN normal as the reference's zero sums do
   (the residues of pitfall 8 in the notes cannot occur).
-- Gravity: every iteration is one fused pass over the compacted unit normals
-  (dot with g -> floor/wall class -> the six weighted outer-product sums), with no 6 x K
-  temporaries. Only this reduction may be reassociated (fastmath "reassoc") so it
-  vectorises; the eigen-solve of the 3x3 matrix stays in numpy.
-- Angle and encoding: fused with the 7x7 fit row by row; MATLAB rounding (half away from
-  zero, saturate, NaN -> 0) as :func:`edge.depth.hha.round_half_away_u8`.
+- Collinear samples (a singular normal matrix: integer determinant 0) give no normal, as
+  normals._singular_windows does.
+- Gravity: one fused pass over the compacted unit normals (dot with g -> floor/wall class ->
+  the six weighted outer-product sums, no 6 x K temporaries) fixes the normals far from the
+  thresholds and flags the rest; the iterations re-classify only those (hha_numba drives the
+  band scheme of gravity.py). Only that reduction may be reassociated (fastmath "reassoc")
+  so it vectorises; the eigen-solve of the 3x3 matrix stays in numpy.
+- Angle and encoding: the 7x7 fit writes the clamped cosines row by row; numpy's (SIMD)
+  arccos follows; one pass writes the three uint8 channels with MATLAB rounding (half away
+  from zero, saturate, NaN -> 0) as :func:`edge.depth.hha.round_half_away_u8`.
 """
 from __future__ import annotations
 
