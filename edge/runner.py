@@ -310,10 +310,14 @@ class GraphRunner:
         last_tick = time.monotonic_ns()
         stop_seen_at: float | None = None
         abort_seen_at: float | None = None
-        while any(t.is_alive() for t in threads):
-            for t in threads:
-                t.join(timeout=0.05)
+        while True:
+            alive = [t for t in threads if t.is_alive()]
+            if not alive:
                 break
+            # Wait on a thread that is still running: joining a finished one (the source,
+            # once it has ended) returns at once, and this loop would spin holding the GIL
+            # while the stages drain, stalling them.
+            alive[0].join(timeout=0.05)
             now = time.monotonic()
             if self._stop_source.is_set() and stop_seen_at is None:
                 stop_seen_at = now

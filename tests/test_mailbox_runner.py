@@ -205,3 +205,15 @@ def test_runner_reports_cpu_time_of_each_stage_apart_from_wall_time(frame_factor
     assert st["sleeps"]["p50_ms"] >= 20.0 and st["sleeps"]["cpu_p50_ms"] < 5.0
     assert st["spins"]["cpu_p50_ms"] >= 10.0 and st["spins"]["p50_ms"] >= st["spins"]["cpu_p50_ms"] - 0.5
     assert st["out"]["cpu_p50_ms"] is not None and st["src"]["cpu_p50_ms"] is None
+
+
+def test_runner_does_not_spin_while_the_graph_drains(frame_factory):
+    """Once the source has ended the main thread waits for the stages without burning a core
+    (a busy loop there held the GIL and stalled the draining stages)."""
+    frames = [frame_factory(i) for i in range(3)]
+    g = Graph(("src", ListSource(frames)), [("slow", Slow(0.25))], [("out", Collect())])
+    c0 = time.process_time()
+    s = GraphRunner(g, GraphOptions(mode="threaded", queue_size=4)).run()
+    cpu = time.process_time() - c0
+    assert s["frames"] == 3 and s["elapsed_s"] >= 0.75
+    assert cpu < 0.25, f"the runner used {cpu:.2f} s of CPU while its stages slept for 0.75 s"
