@@ -198,6 +198,7 @@ def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tm
     encodes and sends every stream; MAVLink goes to a UDP port on loopback.
     """
     import dataclasses
+    import os
     import socket
     import subprocess
     import sys
@@ -220,8 +221,11 @@ def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tm
     # the policy a live camera gets under graph.policy = auto
     policy = "latest" if gc.policy == "auto" else gc.policy
     opts = GraphOptions(mode=gc.mode, policy=policy, queue_size=gc.queue_size, drain_timeout_s=gc.drain_timeout_s)
+    # The ground station stands in for a machine on the other end of the radio link: on the
+    # 2 cores it shares here it runs at the lowest priority, taking spare CPU, not the graph's.
     sub = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect", f"tcp/127.0.0.1:{port}",
-                            "--duration", str(seconds + 20), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            "--duration", str(seconds + 20), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           preexec_fn=lambda: os.nice(19))
     try:
         runner = GraphRunner(g, opts)
         # The subscriber connects within ~0.5 s of open(); the few frames before that go unencoded
