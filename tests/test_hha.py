@@ -359,3 +359,15 @@ def test_stage_resolution_config_errors():
     intr = small_intr(96, 72)
     with pytest.raises(ValueError, match="larger than the 96x72 frame"):
         s.process(make_frame(intr, np.full(intr.shape, 2.0)))
+
+
+def test_stage_resolution_model_keeps_frames_smaller_than_the_network_input():
+    from edge.depth.hha import hha
+
+    s, _ = stage(bundle=str(ROOT / "models" / "default"), resolution="model")  # the default model: 256x212
+    intr = small_intr(96, 72)
+    pose = camera_pose(3.0, 0.0, 1.2, pitch=math.radians(-10))
+    depth, _ = plane_depth(intr, pose, wall_x=0.5)
+    g = gravity_in_camera(pose)
+    out = s.process(make_frame(intr, depth, gravity=g))
+    assert np.array_equal(out.hha, hha(depth, intr, encoding=s.encoding, gravity=g, ranges=s.rng))

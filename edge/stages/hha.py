@@ -48,7 +48,8 @@ class HhaConfig:
     angle_max: float = 180.0
     #: fewest normals for a gravity estimate
     min_gravity_normals: int = 500
-    #: compute HHA at: frame (its size) | model (the bundle's input size; needs bundle) | WxH
+    #: compute HHA at: frame (its size) | model (the bundle's input size, or the frame's if that is
+    #: smaller; needs bundle) | WxH
     resolution: str = "frame"
 
     def validate(self) -> None:
@@ -139,7 +140,10 @@ class HhaStage:
         h, w = frame.shape
         ws = self.work_size
         if ws is not None and (ws[0] > w or ws[1] > h):
-            raise ValueError(f"hha.resolution: {ws[0]}x{ws[1]} is larger than the {w}x{h} frame")
+            if self.cfg.resolution == "model":
+                ws = None  # a frame smaller than the network's input: depth is never upsampled
+            else:
+                raise ValueError(f"hha.resolution: {ws[0]}x{ws[1]} is larger than the {w}x{h} frame")
         if ws is not None and ws != (w, h):
             depth, intr = decimate(depth, intr, *ws)
         try:
