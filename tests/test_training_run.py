@@ -190,3 +190,18 @@ def test_ddp_on_cpu_with_gloo_world_size_2(toy, tmp_path):
     assert m["epochs"][0]["samples"] == 3 and m["epochs"][0]["steps"] == 2
     sums = m["ddp_param_checksums"]["full"]
     assert len(sums) == 2 and sums[0] == sums[1]  # replicas stayed identical
+
+
+def test_step_decay_of_the_learning_rates_by_epoch_and_across_a_resume(toy, tmp_path):
+    sched = {"mode": "async", "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 2, "lr_drop_epoch": 1,
+             "lr_drop_factor": 0.1, "max_steps_per_epoch": 1}
+    Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=dict(sched, epochs_fused=1))), progress=False).run()
+    # extended by a second fused epoch: it runs at a tenth of every rate, whatever the checkpoint held
+    Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=sched)), progress=False).run()
+    ep = [e for e in json.loads((tmp_path / "decay" / "metrics.json").read_text())["epochs"] if e["phase"] == "fused"]
+    assert [e["epoch"] for e in ep] == [0, 1]
+    for name, rate in ep[0]["lr"].items():
+        assert ep[1]["lr"][name] == pytest.approx(rate * 0.1)
+    assert ep[0]["lr"]["rest"] == pytest.approx(1e-2) and ep[0]["lr"]["depth"] == pytest.approx(1e-4)
+    with pytest.raises(ValueError, match="lr_drop_epoch"):
+        make(cfg_dict(toy, tmp_path, "bad", schedule={"lr_drop_factor": 0.0})).validate()

@@ -62,6 +62,10 @@ class ScheduleSection:
     lr_depth: float = 1e-4
     lr_rgb_encoder: float = 1e-3
     lr_rest: float = 1e-2
+    #: a step decay: from this epoch of each phase on (0 = never), every rate is multiplied by
+    #: lr_drop_factor. A function of the epoch, so a resumed or extended run gets the same rates.
+    lr_drop_epoch: int = 0
+    lr_drop_factor: float = 0.1
     momentum: float = 0.9
     weight_decay: float = 1e-4
     #: median_frequency or none
@@ -97,6 +101,9 @@ class TrainConfig:
 
         if not self.data.root:
             raise ValueError("data.root: missing: the dataset folder (a recording or a folder of recordings)")
+        if self.schedule.lr_drop_epoch < 0 or not 0 < self.schedule.lr_drop_factor <= 1:
+            raise ValueError(f"schedule.lr_drop_epoch: expected an epoch >= 0 (0 = never) and 0 < lr_drop_factor <= 1, "
+                             f"got {self.schedule.lr_drop_epoch} and {self.schedule.lr_drop_factor}")
         if self.model.arch not in ARCHS:
             raise ValueError(f"model.arch: unknown {self.model.arch!r}; choose one of {', '.join(ARCHS)}")
         if self.data.num_classes not in (4, 6):

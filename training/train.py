@@ -253,6 +253,7 @@ class Trainer:
         s = self.cfg.schedule
         opt = torch.optim.SGD([{k: v for k, v in g.items()} for g in groups], lr=s.lr, momentum=s.momentum,
                               weight_decay=s.weight_decay)
+        base_lr = [g["lr"] for g in opt.param_groups]
         start = 0
         last = self.ckpt(phase, "last")
         if last.exists():
@@ -268,6 +269,10 @@ class Trainer:
             net = DDP(model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         ds = self.dataset(self.train_refs, train=True)
         for epoch in range(start, epochs):
+            # from the config, not the checkpoint: a resumed run may change the schedule
+            drop = s.lr_drop_factor if s.lr_drop_epoch and epoch >= s.lr_drop_epoch else 1.0
+            for g, lr in zip(opt.param_groups, base_lr):
+                g["lr"] = lr * drop
             t0 = time.monotonic()
             loss, steps, seen = self.train_epoch(net, opt, ds, phase, epoch, epochs, weights)
             record = {"phase": phase, "epoch": epoch, "train_loss": loss, "steps": steps, "samples": seen,
