@@ -215,6 +215,12 @@ def test_int8_bundle_is_smaller_agrees_with_fp32_and_evaluates_in_onnxruntime(ru
     assert rb["model"].endswith("model.onnx") and ra["model"] == "model.pt"
     assert np.asarray(rb["confusion"]).sum() == np.asarray(ra["confusion"]).sum()
     assert abs(rb["pixel_accuracy"] - ra["pixel_accuracy"]) <= 1 - q["label_agreement_with_fp32"] + 0.02
+    # --bundle scores the bundle's network and writes the report into its model.json
+    c = arborseg("eval", runs["edge_lite"], "--bundle", bundle, "--json", "--out", tmp_path / "b.json", timeout=300)
+    assert c.returncode == 0, c.stderr[-2000:]
+    ev = json.loads((bundle / "model.json").read_text())["evaluation"]
+    assert ev["confusion"] == rb["confusion"] and ev["total_accuracy_tree"] == rb["total_accuracy_tree"]
+    assert "--bundle" in ev["command"] and json.loads((bundle / "model.json").read_text())["precision"] == "int8"
     bad = arborseg("eval", runs["edge_lite"], "--onnx", tmp_path / "missing.onnx")
     assert bad.returncode == 2 and "missing.onnx: file not found" in bad.stderr
     bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "x", "--precision", "int8", "--fp16-weights")

@@ -140,6 +140,8 @@ def register_eval(sub) -> None:
     p.add_argument("--limit", type=int, default=0, help="at most N frames")
     p.add_argument("--onnx", metavar="MODEL.onnx", help="evaluate this exported network (e.g. a bundle's "
                    "model.onnx, INT8 or not) in onnxruntime instead of the run's model.pt; same data and metrics")
+    p.add_argument("--bundle", metavar="DIR", help="evaluate the bundle's model.onnx (as --onnx) and write the "
+                   "report into DIR/model.json as 'evaluation'")
     p.add_argument("--json", action="store_true", help="print the full report as one JSON object")
     p.add_argument("--out", help="write the report here (default RUN/eval.json)")
     p.set_defaults(func=_eval)
@@ -148,9 +150,16 @@ def register_eval(sub) -> None:
 def _eval(args) -> int:
     from .evaluate import evaluate, markdown, write
 
+    if args.bundle and args.onnx:
+        return _fail("--bundle evaluates DIR/model.onnx; give --bundle or --onnx, not both")
+    onnx = str(Path(args.bundle) / "model.onnx") if args.bundle else args.onnx
     try:
         rep = evaluate(args.run, args.data, args.split, args.noise, limit=args.limit, progress=not args.json,
-                       onnx=args.onnx)
+                       onnx=onnx)
+        if args.bundle:
+            from .export import record_evaluation
+
+            record_evaluation(Path(args.bundle), rep, "arborseg eval " + " ".join(sys.argv[2:]))
     except ValueError as exc:
         return _fail(str(exc))
     write(rep, Path(args.out) if args.out else Path(args.run) / "eval.json")

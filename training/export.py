@@ -292,3 +292,16 @@ def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, 
         out["speed_int8"] = bench(s8, feeds, bench_repeat)
         out["speedup"] = out["speed_fp32"]["median_ms"] / out["speed_int8"]["median_ms"]
     return out
+
+
+def record_evaluation(bundle_dir: Path, report: dict, command: str) -> None:
+    """Write an evaluation report of the bundle's own network into its model.json (atomically)."""
+    mj = bundle_dir / "model.json"
+    try:
+        meta = json.loads(mj.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--bundle: {mj}: cannot read the bundle's model.json ({exc})") from None
+    meta["evaluation"] = dict(report, command=command)
+    tmp = mj.with_name(".model.json.tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(mj)
