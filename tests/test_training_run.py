@@ -142,7 +142,7 @@ def _weights(path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["killed", "extended"])
+@pytest.mark.parametrize("how", ["killed", "extended", "extension killed"])
 def test_resume_reproduces_the_same_weights(toy, tmp_path, how):
     full = make(cfg_dict(toy, tmp_path, "straight", schedule={"epochs": 2}))
     Trainer(full, progress=False).run()
@@ -154,6 +154,11 @@ def test_resume_reproduces_the_same_weights(toy, tmp_path, how):
         (rd / "checkpoints" / "full-final.pt").unlink()
         (rd / "model.pt").unlink()
     # "extended": the phase had finished with 1 epoch; the new config asks for a second one
+    if how == "extension killed":  # the second epoch ran, but the run died before the phase's end
+        short_final = (rd / "checkpoints" / "full-final.pt").read_bytes()
+        Trainer(make(cfg_dict(toy, tmp_path, "resumed", schedule={"epochs": 2})), progress=False).run()
+        (rd / "checkpoints" / "full-final.pt").write_bytes(short_final)  # the 1-epoch final is left behind
+        (rd / "model.pt").unlink()
     cfg_path = tmp_path / "resumed.toml"
     cfg_path.write_text(to_toml(cfg_dict(toy, tmp_path, "resumed", schedule={"epochs": 2})))
     p = arborseg("train", cfg_path, "--no-progress", timeout=300)

@@ -239,7 +239,13 @@ class Trainer:
         if done_epochs < epochs:
             log.info("phase %s has %d of %d epochs: training it further", phase, done_epochs, epochs)
             return False
-        return True
+        # An extension stopped before its end leaves the shorter phase's final behind: the
+        # final must hold the last epoch's weights, else it is written again from the last.
+        final = self.ckpt(phase, "final")
+        held = torch.load(final, map_location="cpu", weights_only=True).get("epochs")
+        if held is not None:
+            return int(held) == done_epochs
+        return final.stat().st_mtime >= last.stat().st_mtime  # finals written before "epochs" was kept
 
     def barrier(self) -> None:
         if self.dist.world > 1:
@@ -288,7 +294,8 @@ class Trainer:
         if self.dist.world > 1:
             self.ddp_checksums[phase] = self.gather_checksums(model)
         if self.dist.main:
-            _atomic_torch(self.ckpt(phase, "final"), {"phase": phase, "model": model.state_dict()})
+            _atomic_torch(self.ckpt(phase, "final"), {"phase": phase, "model": model.state_dict(),
+                                                      "epochs": max(start, epochs)})
             self.write_metrics({"ddp_param_checksums": self.ddp_checksums} if self.ddp_checksums else None)
         self.barrier()
         return model.cpu()
