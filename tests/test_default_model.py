@@ -1,10 +1,10 @@
 """The bundled default model (models/default) on the bundled recording (data/demo), through the real graph.
 
 Floor: 0.75 total accuracy on tree pixels (trunk, branch, twig, leaf; the paper's measure). Why that number:
-the model reached 0.774 on the held-out test instances (six unseen trees, clean depth) and 0.82 on this
-recording with Kinect noise on (docs/results.md); data/demo is sassafras instance 0, a tree whose other
-viewpoints were in the training set, so it should not score below the held-out figure by much, and 0.75 is
-well above what a model that only knows leaves would get here (checked below as well).
+the shipped INT8 model reached 0.777 on the held-out test instances (six unseen trees, clean depth;
+docs/results.md); data/demo is sassafras instance 0, a tree whose other viewpoints were in the training set,
+so it should not score below the held-out figure by much, and 0.75 is well above what a model that only
+knows leaves would get here (checked below as well).
 """
 import json
 
@@ -48,3 +48,8 @@ def test_default_bundle_is_small_and_describes_itself():
     assert meta["architecture"]["arch"] == "edge_lite" and meta["architecture"]["schedule"] == "async"
     assert meta["depth_encoding"]["name"] == "hha" and meta["classes"]["names"][5] == "leaf"
     assert meta["parity"]["label_agreement"] >= 0.99
+    # it ships as static INT8, checked against its float32 graph and scored on the held-out split itself
+    assert meta["precision"] == "int8" and meta["quantization"]["parity_fp32_onnx"]["label_agreement"] >= 0.999
+    ev = meta["evaluation"]
+    assert ev["split"] == "test" and ev["images"] == 720 and ev["model"].endswith("model.onnx")
+    assert ev["total_accuracy_tree"] >= FLOOR and set(ev["recall"]) == set(meta["classes"]["names"])
