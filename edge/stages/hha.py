@@ -115,6 +115,8 @@ class HhaStage:
                 self.rng = HhaRanges.from_dict(b.depth_ranges)
         self.work_size = None  # (width, height) or None = the frame's
         if self.cfg.resolution == "model":
+            if not self.cfg.bundle:
+                raise ValueError("resolution: 'model' needs bundle = the model bundle whose input size to use")
             self.work_size = (b.width, b.height)
         elif self.cfg.resolution != "frame":
             self.work_size = self.cfg.fixed_size()
