@@ -218,9 +218,7 @@ def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tm
     src.live = True
     g = Graph(source=("camera", src), stages=shipped.stages, sinks=shipped.sinks)
     gc = cfg.graph
-    # the policy a live camera gets under graph.policy = auto
-    policy = "latest" if gc.policy == "auto" else gc.policy
-    opts = GraphOptions(mode=gc.mode, policy=policy, queue_size=gc.queue_size, drain_timeout_s=gc.drain_timeout_s)
+    opts = GraphOptions(mode=gc.mode, policy=gc.policy, queue_size=gc.queue_size, drain_timeout_s=gc.drain_timeout_s)
     # The ground station stands in for a machine on the other end of the radio link: on the
     # 2 cores it shares here it runs at the lowest priority, taking spare CPU, not the graph's.
     sub = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect", f"tcp/127.0.0.1:{port}",
@@ -237,7 +235,7 @@ def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tm
             sub.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             sub.kill()
-    summary["graph_options"] = dataclasses.asdict(opts)
+    summary["graph_options"] = dict(dataclasses.asdict(opts), policy=runner.policy)  # auto resolved: live -> latest
     return summary
 
 
