@@ -153,6 +153,27 @@ def test_tensor_helpers():
     np.testing.assert_allclose(conf, np.e / (np.e + 2), rtol=1e-6)
 
 
+def test_argmax_channels_matches_numpy_ties_included():
+    from edge.infer.tensors import argmax_channels
+
+    rng = np.random.default_rng(3)
+    z = rng.integers(0, 4, (6, 9, 11)).astype(np.float32)  # few values: many ties
+    assert np.array_equal(argmax_channels(z), np.argmax(z, axis=0).astype(np.uint8))
+    z = rng.standard_normal((6, 5, 7)).astype(np.float32)
+    assert np.array_equal(argmax_channels(z), np.argmax(z, axis=0))
+
+
+def test_intra_op_threads_do_not_spin_by_default(tmp_path):
+    from edge.infer.session import create_session
+
+    make_bundle(tmp_path / "m", depth_channels=0)
+    spin = "session.intra_op.allow_spinning"
+    sess, _ = create_session(tmp_path / "m" / "model.onnx", None, threads=2)
+    assert sess.get_session_options().get_session_config_entry(spin) == "0"
+    sess, _ = create_session(tmp_path / "m" / "model.onnx", None, threads=2, spin=True)
+    assert sess.get_session_options().get_session_config_entry(spin) == "1"
+
+
 def test_graph_with_inference_records_predictions(tmp_path):
     from edge.recording import RecordingReader
 

@@ -42,6 +42,19 @@ def test_round_trip_is_bit_exact(tmp_path, frame_factory):
             assert (tmp_path / "r" / sub / name).read_bytes() == (tmp_path / "r2" / sub / name).read_bytes()
 
 
+def test_png_encoding_uses_run_length_matching(frame_factory):
+    from edge.recording.codec import decode_png, encode_png
+
+    labels = frame_factory(0).gt_labels
+    ours = encode_png(labels, 1)
+    assert np.array_equal(decode_png(ours, "labels", kind="label8"), labels)
+    ok, default = cv2.imencode(".png", labels, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    # the same image, same level, default zlib strategy: Z_RLE must give a different, smaller stream
+    assert ok and ours != default.tobytes() and len(ours) < len(default)
+    depth = depth_to_png16(frame_factory(0).depth, 1000.0)
+    assert np.array_equal(decode_png(encode_png(depth, 1), "depth", kind="depth16"), depth)
+
+
 def test_depth_codec_units():
     d = np.array([[np.nan, 0.0, 1.2344, 1.2346, 70.0, -1.0]], np.float32)
     raw = depth_to_png16(d, 1000.0)

@@ -117,6 +117,19 @@ def test_experiment_smoke_writes_markdown_and_json(tmp_path):
     row = next(line for line in md.splitlines() if line.startswith("| RGB |"))
     total_w = body["runs"][0]["metrics"]["total_accuracy_tree"]
     assert f"{total_w:.3f}" in row
+    # a report of what is trained so far trains nothing and lists the rest
+    before = sorted(d.name for d in (out / "runs").iterdir())
+    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
+                 "--finished-only", "--no-progress", "--match=-c6-", timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert sorted(d.name for d in (out / "runs").iterdir()) == before
+    body = json.loads((out / "results.json").read_text())
+    assert [r["run"] for r in body["runs"]] == ["table2-rgb-sync-c6-w", "table2-rgb-sync-c6-nw"]
+    assert len(body["not_trained"]) == 12 and body["cells"] == 14
+    assert "2 of 14 cells trained so far" in (out / "results.md").read_text()
+    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", tmp_path / "none",
+                 "--finished-only")
+    assert p.returncode == 2 and "none of the 28 cells" in p.stderr
     p = arborseg("train", "experiment", "table9", "--data", "toy", "--out", out)
     assert p.returncode == 2 and "table2, table3 or species" in p.stderr
 

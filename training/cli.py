@@ -52,6 +52,8 @@ def register_train(sub) -> None:
     p.add_argument("--only", type=int, default=0, help="experiment: run only the first N cells")
     p.add_argument("--match", help="experiment: run only the cells whose run name matches this regex, "
                                    "e.g. 'c6-w$' (6 classes, weighted)")
+    p.add_argument("--finished-only", action="store_true",
+                   help="experiment: report the cells already trained in --out and train none")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_train)
 
@@ -123,7 +125,8 @@ def _experiment(args) -> int:
         print("note: edge.depth.hha is not installed; using the stand-in HHA/HA encodings", file=sys.stderr)
     try:
         body = run_experiment(args.experiment, args.scale, data, out, args.seed, enc, noise,
-                              progress=not args.no_progress, only=args.only, match=args.match)
+                              progress=not args.no_progress, only=args.only, match=args.match,
+                              finished_only=args.finished_only)
     except ValueError as exc:
         return _fail(str(exc))
     print((out / "results.md").read_text())

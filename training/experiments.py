@@ -112,7 +112,10 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
 
 def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed: int = 0,
                    encodings: dict | None = None, noise: str = "kinect", progress: bool = True,
-                   only: int = 0, match: str | None = None) -> dict:
+                   only: int = 0, match: str | None = None, finished_only: bool = False) -> dict:
+    """Train (unless finished_only) and evaluate every cell; OUT/results.json and .md are
+    rewritten after each cell. finished_only: report the cells already trained, train none
+    (a look at a grid that another process is still running, or one stopped half way)."""
     from .config import from_dict
     from .data import index_frames
     from .evaluate import evaluate
@@ -131,15 +134,20 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
         runs = runs[:only]
     if not runs:
         raise ValueError(f"--match: no cell of {name} matches {match!r}")
-    results = []
+    results: list[dict] = []
+    skipped: list[str] = []
     t0 = time.monotonic()
     for i, rc in enumerate(runs, 1):
         key = rc.pop("_key")
         cfg = from_dict(rc, f"experiment {name} run {rc['run']['name']}")
         run_dir = Path(cfg.run.out) / cfg.run.name
+        trained = (run_dir / "model.pt").exists()
+        if finished_only and not trained:
+            skipped.append(cfg.run.name)
+            continue
         if progress:
             print(f"[{i}/{len(runs)}] {cfg.run.name}  ({time.monotonic() - t0:.0f} s so far)", flush=True)
-        if not (run_dir / "model.pt").exists():
+        if not trained:
             Trainer(cfg, run_dir, progress=progress).run()
         rep = evaluate(run_dir)
         results.append({"key": key, "run": cfg.run.name, "metrics": {
@@ -150,9 +158,18 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
         body = {"experiment": name, "scale": scale_name, "match": match, "scale_settings": SCALES[scale_name],
                 "data": str(data), "seconds": round(time.monotonic() - t0, 1), "encodings": encodings or {},
                 "cells_done": len(results), "cells": len(runs), "runs": results}
-        (out / "results.json").write_text(json.dumps(body, indent=1))
-        (out / "results.md").write_text(markdown(body))
+        _write(out, body)
+    if finished_only:
+        if not results:
+            raise ValueError(f"--finished-only: none of the {len(runs)} cells of {name} in {out} is trained yet")
+        body["not_trained"] = skipped
+        _write(out, body)
     return body
+
+
+def _write(out: Path, body: dict) -> None:
+    (out / "results.json").write_text(json.dumps(body, indent=1))
+    (out / "results.md").write_text(markdown(body))
 
 
 def _f(v) -> str:
@@ -162,6 +179,9 @@ def _f(v) -> str:
 def markdown(body: dict) -> str:
     name = body["experiment"]
     head = [f"### {name} (scale {body['scale']}, data {body['data']})", ""]
+    if body.get("not_trained"):
+        head += [f"{body['cells_done']} of {body['cells']} cells trained so far; not yet: "
+                 + ", ".join(f"`{n}`" for n in body["not_trained"]), ""]
     if name in ("table2", "table3"):
         rows = []
         for classes, cols in ((6, ("trunk", "branch", "twig", "leaf")), (4, ("wood", "leaf"))):

@@ -12,8 +12,13 @@ log = logging.getLogger("arborseg.infer")
 PREFERRED = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
 
-def create_session(onnx_path: Path, providers: list[str] | None = None, threads: int = 2):
-    """Returns (session, providers actually in use). Raises BundleError on a corrupt model."""
+def create_session(onnx_path: Path, providers: list[str] | None = None, threads: int = 2, spin: bool = False):
+    """Returns (session, providers actually in use). Raises BundleError on a corrupt model.
+
+    ``spin``: let idle intra-op threads busy-wait for the next call. Off by default: on the
+    companion computer's few cores a spinning worker takes the core that cleanup, HHA and the
+    sinks need between two network calls (bench pipeline with 2 threads: ~1-2 fps more without).
+    """
     import onnxruntime as ort
 
     wanted = list(providers or PREFERRED)
@@ -27,6 +32,7 @@ def create_session(onnx_path: Path, providers: list[str] | None = None, threads:
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     try:
         sess = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=use)
     except Exception as exc:  # onnxruntime raises its own exception types for a bad file

@@ -26,10 +26,26 @@ def to_input(img: np.ndarray, width: int, height: int, mean, std, *, nearest: bo
     return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
 
 
+def argmax_channels(z: np.ndarray) -> np.ndarray:
+    """KxHxW scores -> uint8 HxW index of the largest (the first one on ties, as np.argmax).
+
+    One pass per class over contiguous planes: np.argmax along the leading axis strides
+    across planes and costs about twice as much for the handful of classes a model has.
+    """
+    best = z[0].copy()
+    labels = np.zeros(z.shape[1:], np.uint8)
+    higher = np.empty(z.shape[1:], bool)
+    for k in range(1, z.shape[0]):
+        np.greater(z[k], best, out=higher)  # strict: an equal score keeps the earlier class
+        np.putmask(labels, higher, k)
+        np.maximum(best, z[k], out=best)
+    return labels
+
+
 def labels_from_logits(logits: np.ndarray, want_confidence: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """[1, K, H, W] logits -> uint8 labels HxW and (optionally) float32 softmax max-probability."""
     z = logits[0]
-    labels = np.argmax(z, axis=0).astype(np.uint8)
+    labels = argmax_channels(z)
     if not want_confidence:
         return labels, None
     m = z.max(axis=0)

@@ -40,7 +40,11 @@ def encode_png(img: np.ndarray, level: int = 1) -> bytes:
     """RGB uint8 HxWx3, or single-channel uint8/uint16 HxW, to PNG bytes."""
     if img.ndim == 3:
         img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    # Z_RLE: label maps and depth are runs of equal values after PNG's row filters; run-length
+    # matching finds them as well as the default search, at once: label PNGs come out 25-50 %
+    # smaller and encoding is no slower (docs/benchmarks.md). Any PNG decoder reads the result.
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, int(level),
+                                                                cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
     if not ok:
         raise FrameError(f"PNG encoding failed for an array of {img.dtype} {img.shape}")
     return buf.tobytes()

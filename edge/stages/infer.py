@@ -27,6 +27,8 @@ class InferConfig:
     bundle: str = "models/default"
     #: intra-op threads for the CPU provider
     threads: int = 2
+    #: idle intra-op threads busy-wait for the next frame (lower latency on a machine with cores to spare)
+    spin: bool = False
     #: execution providers in order of preference; empty = TensorRT, CUDA, CPU (what is installed)
     providers: list[str] = field(default_factory=list)
     #: also write frame.confidence (max softmax probability)
@@ -81,7 +83,8 @@ class InferenceStage:
 
         self.ctx = ctx
         self.bundle = load_bundle(self.cfg.bundle)
-        self.session, self.providers = create_session(self.bundle.onnx_path, self.cfg.providers or None, self.cfg.threads)
+        self.session, self.providers = create_session(self.bundle.onnx_path, self.cfg.providers or None,
+                                                         self.cfg.threads, self.cfg.spin)
         check_onnx_io(self.bundle, self.session)
         wanted = self.cfg.providers or []
         if wanted and self.providers[0] != wanted[0]:
