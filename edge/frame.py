@@ -148,6 +148,8 @@ class Frame:
     confidence: np.ndarray | None = None
     # per-stage timing marks: stage name -> (start_ns, end_ns), monotonic; filled by the runner
     marks: dict[str, tuple[int, int]] = field(default_factory=dict)
+    # per-stage CPU time of the stage's thread on this frame, ns; filled by the runner
+    cpu_ns: dict[str, int] = field(default_factory=dict)
     # free-form flags a stage raises on this frame (e.g. "hha_all_invalid")
     flags: frozenset[str] = frozenset()
 
@@ -218,6 +220,7 @@ class Frame:
                 raise FrameError(f"{name}: expected an array of {self.shape[0]}x{self.shape[1]} (HxW), got {_describe(a)}")
         new = dataclasses.replace(self, **{k: (None if v is None else readonly(v)) for k, v in arrays.items()})
         new.marks = dict(self.marks)
+        new.cpu_ns = dict(self.cpu_ns)
         if flags:
             new.flags = self.flags | frozenset(flags)
         return new

@@ -37,6 +37,9 @@ class StageMetrics:
     # CPU time of the stage's own thread per call: wall time well above it means the stage
     # waited for a core (or the GIL), not that its work got slower
     cpu_ns: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=WINDOW))
+    # sinks only: where each frame's capture -> done time went (latency_parts), beside e2e_ns
+    parts_names: tuple[str, ...] = ()
+    parts_ns: collections.deque[tuple[int, ...]] = field(default_factory=lambda: collections.deque(maxlen=WINDOW))
 
     def record(self, start_ns: int, end_ns: int, cpu_ns: int | None = None) -> None:
         self.frames += 1
@@ -51,6 +54,42 @@ class StageMetrics:
         if self.frames < 2 or self.first_ns is None or self.last_ns is None or self.last_ns <= self.first_ns:
             return None
         return (self.frames - 1) / ((self.last_ns - self.first_ns) / 1e9)
+
+
+def latency_parts(frame, chain: list[str], sink_start_ns: int, sink_end_ns: int,
+                  sink_cpu_ns: int) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """Split a frame's capture -> sink done time into waits and stage calls (ns).
+
+    For each stage of the chain: ``wait NAME`` (from the end of the step before, the capture
+    for the first, to the call's start: queueing and hand-off), ``NAME`` (the call, wall) and
+    ``NAME cpu`` (the CPU its thread spent in it; wall far above CPU means the call waited for a
+    core or the GIL, CPU far above its median means the work itself got slower). Then the same
+    three for the sink. The waits and calls add up to the total.
+    """
+    names: list[str] = []
+    vals: list[int] = []
+    prev = frame.t_capture_ns
+    for n in chain:
+        start, end = frame.marks.get(n, (prev, prev))
+        names += [f"wait {n}", n, f"{n} cpu"]
+        vals += [start - prev, end - start, frame.cpu_ns.get(n, 0)]
+        prev = end
+    names += ["wait sink", "sink", "sink cpu"]
+    vals += [sink_start_ns - prev, sink_end_ns - sink_start_ns, sink_cpu_ns]
+    return tuple(names), tuple(vals)
+
+
+def anatomy(names: tuple[str, ...], parts: list[tuple[int, ...]], totals: list[int], slowest: float = 0.01) -> dict:
+    """Median of each part over all frames, and its mean over the slowest ``slowest`` share of
+    them (at least one frame): what the p99 is made of."""
+    a = np.asarray(parts, np.float64) / 1e6
+    t = np.asarray(totals, np.float64)
+    k = max(1, int(round(len(t) * slowest)))
+    worst = np.argsort(t)[-k:]
+    return {"parts": list(names), "frames": len(t), "slowest_frames": k,
+            "slowest_total_ms": float(t[worst].mean() / 1e6),
+            "median_ms": {n: float(v) for n, v in zip(names, np.median(a, axis=0))},
+            "slowest_ms": {n: float(v) for n, v in zip(names, a[worst].mean(axis=0))}}
 
 
 class GraphMetrics:
@@ -83,8 +122,14 @@ class GraphMetrics:
             self.e2e_ns.append(end_ns - t_capture_ns)
             self.frames_out += 1
 
-    def sink_done(self, sink: str, t_capture_ns: int, end_ns: int) -> None:
-        self.stages[sink].e2e_ns.append(end_ns - t_capture_ns)
+    def sink_done(self, sink: str, t_capture_ns: int, end_ns: int,
+                  parts: tuple[tuple[str, ...], tuple[int, ...]] | None = None) -> None:
+        m = self.stages[sink]
+        with self._lock:  # e2e_ns and parts_ns stay aligned, frame for frame
+            m.e2e_ns.append(end_ns - t_capture_ns)
+            if parts is not None:
+                m.parts_names = parts[0]
+                m.parts_ns.append(parts[1])
 
     def drops(self) -> int:
         return sum(getattr(mb, "drops", 0) for mb in self.edges.values())
@@ -110,6 +155,8 @@ class GraphMetrics:
                 if m.kind == "sink":
                     stages[name]["e2e_p50_ms"] = percentile_ms(m.e2e_ns, 50)
                     stages[name]["e2e_p99_ms"] = percentile_ms(m.e2e_ns, 99)
+                    if m.parts_ns and len(m.parts_ns) == len(m.e2e_ns):
+                        stages[name]["latency_anatomy"] = anatomy(m.parts_names, list(m.parts_ns), list(m.e2e_ns))
             edges = {
                 name: {"policy": mb.policy, "capacity": mb.capacity, "drops": mb.drops, "max_depth": mb.max_depth}
                 for name, mb in self.edges.items()
@@ -165,6 +212,11 @@ def format_table(summary: dict) -> str:
     lines.insert(1, "  ".join("-" * w for w in widths))
     for name, e in summary["edges"].items():
         lines.append(f"edge {name}: policy={e['policy']} capacity={e['capacity']} drops={e['drops']} max_depth={e['max_depth']}")
+    slow = [(s.get("e2e_p99_ms") or 0.0, name, s["latency_anatomy"]) for name, s in summary["stages"].items()
+            if s.get("latency_anatomy")]
+    if slow:
+        _, name, an = max(slow)
+        lines.append(format_anatomy(name, an))
     q = summary.get("quality") or {}
     if "class_fractions" in q:
         lines.append("predicted classes: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in q["class_fractions"].items()))
@@ -175,3 +227,18 @@ def format_table(summary: dict) -> str:
         f"capture->chain end p50 {f(summary['latency_p50_ms'])} ms p99 {f(summary['latency_p99_ms'])} ms, drops {summary['drops']}"
     )
     return "\n".join(lines)
+
+
+def format_anatomy(sink: str, an: dict) -> str:
+    """One line: where the slowest frames' time went (wall, with CPU in brackets)."""
+    med, slow = an["median_ms"], an["slowest_ms"]
+    bits = []
+    for n in an["parts"]:
+        if n.endswith(" cpu"):
+            continue
+        text = f"{n} {slow[n]:.1f} ({med[n]:.1f})"
+        if f"{n} cpu" in slow:
+            text += f" cpu {slow[n + ' cpu']:.1f} ({med[n + ' cpu']:.1f})"
+        bits.append(text)
+    return (f"slowest {an['slowest_frames']} of {an['frames']} frames at {sink}, capture->done "
+            f"{an['slowest_total_ms']:.1f} ms, ms (median in brackets): " + ", ".join(bits))

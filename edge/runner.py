@@ -21,7 +21,7 @@ from typing import Callable
 
 from .frame import Frame
 from .mailbox import EOS, Mailbox
-from .metrics import GraphMetrics
+from .metrics import GraphMetrics, latency_parts
 from .stage import Sink, Source, Stage, StageContext
 
 log = logging.getLogger("arborseg.runner")
@@ -103,6 +103,7 @@ class GraphRunner:
     def _open_all(self) -> None:
         m = self.metrics
         src_name, _ = self.graph.source
+        self._chain = [n for n, _ in self.graph.stages]
         m.add_stage(src_name, "source")
         for n, _ in self.graph.stages:
             m.add_stage(n, "stage")
@@ -163,20 +164,24 @@ class GraphRunner:
         t, c = time.monotonic_ns(), time.thread_time_ns()
         out = stage.process(frame)
         t1 = time.monotonic_ns()
+        cpu = time.thread_time_ns() - c
         sm = self.metrics.stages[name]
-        sm.record(t, t1, time.thread_time_ns() - c)
+        sm.record(t, t1, cpu)
         if out is None:
             sm.dropped_by_stage += 1
         else:
             out.marks[name] = (t, t1)
+            out.cpu_ns[name] = cpu
         return out
 
     def _consume(self, name: str, sink: Sink, frame: Frame) -> None:
         t, c = time.monotonic_ns(), time.thread_time_ns()
         sink.consume(frame)
         t1 = time.monotonic_ns()
-        self.metrics.stages[name].record(t, t1, time.thread_time_ns() - c)
-        self.metrics.sink_done(name, frame.t_capture_ns, t1)
+        cpu = time.thread_time_ns() - c
+        self.metrics.stages[name].record(t, t1, cpu)
+        self.metrics.sink_done(name, frame.t_capture_ns, t1,
+                               latency_parts(frame, self._chain, t, t1, cpu))
 
     # -- sequential ------------------------------------------------------------------
     def _run_sequential(self, on_tick, tick_s) -> None:

@@ -4,6 +4,7 @@ import time
 import pytest
 
 from edge.mailbox import EOS, Mailbox
+from edge.metrics import format_table
 from edge.runner import Graph, GraphError, GraphOptions, GraphRunner
 from edge.stages.null import NullSink
 
@@ -217,3 +218,57 @@ def test_runner_does_not_spin_while_the_graph_drains(frame_factory):
     cpu = time.process_time() - c0
     assert s["frames"] == 3 and s["elapsed_s"] >= 0.75
     assert cpu < 0.25, f"the runner used {cpu:.2f} s of CPU while its stages slept for 0.75 s"
+
+
+def test_latency_parts_split_the_total_exactly(frame_factory):
+    from edge.metrics import anatomy, latency_parts
+
+    f = frame_factory(0)
+    f.t_capture_ns = 1_000_000
+    f.marks.update({"cleanup": (3_000_000, 7_000_000), "infer": (9_000_000, 29_000_000)})
+    f.cpu_ns.update({"cleanup": 3_500_000, "infer": 19_000_000})
+    names, vals = latency_parts(f, ["cleanup", "infer"], 30_000_000, 40_000_000, 8_000_000)
+    assert names == ("wait cleanup", "cleanup", "cleanup cpu", "wait infer", "infer", "infer cpu",
+                     "wait sink", "sink", "sink cpu")
+    assert vals == (2_000_000, 4_000_000, 3_500_000, 2_000_000, 20_000_000, 19_000_000,
+                    1_000_000, 10_000_000, 8_000_000)
+    wall = [v for n, v in zip(names, vals) if not n.endswith(" cpu")]
+    assert sum(wall) == 40_000_000 - f.t_capture_ns
+    # 200 frames: the two slowest (1 %) are the ones whose infer call took long
+    parts = [vals] * 198 + [tuple(v * 3 for v in vals), tuple(v * 5 for v in vals)]
+    totals = [39_000_000] * 198 + [117_000_000, 195_000_000]
+    an = anatomy(names, parts, totals)
+    assert an["slowest_frames"] == 2 and an["slowest_total_ms"] == 156.0
+    assert an["median_ms"]["infer"] == 20.0 and an["slowest_ms"]["infer"] == 80.0
+
+
+def test_runner_shows_where_the_slowest_frames_waited(frame_factory):
+    class StallsOnce(Slow):
+        def __init__(self):
+            pass
+
+        def process(self, f):
+            if f.seq == 5:
+                time.sleep(0.2)  # a stall without CPU, as when a core is taken
+            return f
+
+    class Camera(ListSource):
+        def read(self):
+            f = super().read()
+            if f is not None:
+                f.t_capture_ns = time.monotonic_ns()  # stamped when delivered, as a camera does
+            return f
+
+    frames = [frame_factory(i) for i in range(40)]
+    g = Graph(("src", Camera(frames, delay=0.01)), [("a", Slow(0.0)), ("stalls", StallsOnce())],
+              [("out", Collect())])
+    s = GraphRunner(g, GraphOptions(mode="threaded", queue_size=64)).run()
+    an = s["stages"]["out"]["latency_anatomy"]
+    assert an["frames"] == 40 and an["slowest_frames"] == 1 and an["slowest_total_ms"] >= 180.0
+    slow = an["slowest_ms"]
+    # frame 5 itself (in the call) or the one behind it (queued for the call): either way it is
+    # the stalling stage, not the others, and it burnt no CPU there
+    assert slow["wait stalls"] + slow["stalls"] >= 180.0 and slow["stalls cpu"] < 20.0
+    assert slow["a"] < 20.0 and an["median_ms"]["stalls"] < 20.0
+    line = next(x for x in format_table(s).splitlines() if x.startswith("slowest 1 of 40 frames at out"))
+    assert "stalls " in line and "wait stalls" in line

@@ -163,6 +163,8 @@ def run(args) -> dict:
             # the headline figures are now the whole graph's: capture -> published over zenoh
             median_ms=zen["e2e_p50_ms"], p99_ms=zen["e2e_p99_ms"], fps=zen["fps"],
             frames_published=zen["frames"], drops=g["drops"],
+            # where the capture -> published time of the median and of the slowest 1 % went
+            latency_anatomy=zen.get("latency_anatomy"),
             stage_p50_ms={n: s["p50_ms"] for n, s in g["stages"].items()},
             stage_p99_ms={n: s["p99_ms"] for n, s in g["stages"].items()},
             stage_cpu_p50_ms={n: s["cpu_p50_ms"] for n, s in g["stages"].items() if s["cpu_p50_ms"] is not None},
