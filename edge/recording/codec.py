@@ -38,13 +38,15 @@ def png16_to_depth(raw: np.ndarray, scale: float) -> np.ndarray:
 
 def encode_png(img: np.ndarray, level: int = 1) -> bytes:
     """RGB uint8 HxWx3, or single-channel uint8/uint16 HxW, to PNG bytes."""
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
     if img.ndim == 3:
         img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
-    # Z_RLE: label maps and depth are runs of equal values after PNG's row filters; run-length
-    # matching finds them as well as the default search, at once: label PNGs come out 25-50 %
-    # smaller and encoding is no slower (docs/benchmarks.md). Any PNG decoder reads the result.
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, int(level),
-                                                                cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
+    else:
+        # Z_RLE for label maps and depth: after PNG's row filters they are runs of equal bytes,
+        # which run-length matching finds at once: labels 28-50 % and depth 7-26 % smaller, and
+        # faster to encode (docs/benchmarks.md). Colour images gain nothing from it (+3 %).
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), params)
     if not ok:
         raise FrameError(f"PNG encoding failed for an array of {img.dtype} {img.shape}")
     return buf.tobytes()
