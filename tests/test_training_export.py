@@ -144,6 +144,7 @@ def test_species_grid_combinations():
     assert ks.count(("rgb_ha", 2)) == 3 and ks.count(("rgb_hha", 5)) == 3
     for r in runs:
         assert len(r["split"]["train_species"]) == r["_key"]["k"] and r["schedule"]["mode"] == "async"
+        assert r["split"]["train_frames_total"] == 240  # fixed while k varies, as in the paper
     t2 = grid("table2", "smoke", "d", Path("/x"))
     assert len(t2) == 7 * 2 * 2  # 6 paper rows + the edge model, x 6/4 classes x weighted/not
     t3 = grid("table3", "smoke", "d", Path("/x"), noise="standin_gaussian")

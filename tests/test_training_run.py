@@ -57,6 +57,28 @@ def test_split_orders_numeric_instances_numerically():
     assert [r.index for r in test] == [2]
 
 
+def test_split_can_hold_the_training_set_size_fixed_across_species():
+    from training.data import FrameRef
+
+    refs = [FrameRef("r", 100 * s + 10 * i + f, f"sp{s}", str(i)) for s in range(4) for i in range(3) for f in range(10)]
+    sizes = {}
+    for k in (1, 2, 3, 4):
+        cfg = SplitConfig(train_species=[f"sp{s}" for s in range(k)], train_frames_total=12, max_per_instance=5)
+        train, test = split(refs, cfg)
+        sizes[k] = len(train)
+        per = {}
+        for r in train:
+            per[(r.species, r.instance)] = per.get((r.species, r.instance), 0) + 1
+        assert set(per) == {(f"sp{s}", str(i)) for s in range(k) for i in range(2)}  # instance 2 is held out
+        assert max(per.values()) - min(per.values()) <= 1  # evenly over the trained trees
+        assert len(test) == 4 * 5  # the test split keeps every species, max_per_instance each
+    # k=1: 6 frames from each of its 2 trees; k=4: 12 over 8 trees; k=3: 2 frames x 6 trees
+    assert sizes == {1: 12, 2: 12, 3: 12, 4: 12}
+    # more than the trees hold: all of their frames
+    train, _ = split(refs, SplitConfig(train_species=["sp0"], train_frames_total=50))
+    assert len(train) == 20
+
+
 def test_config_errors_name_the_key(toy, tmp_path):
     with pytest.raises(ValueError, match=r"schedule\.epochz: unknown key"):
         make(cfg_dict(toy, tmp_path, "x", schedule={"epochz": 1}))

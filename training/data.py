@@ -92,13 +92,19 @@ class SplitConfig:
     stride: int = 1
     #: at most this many frames per (species, instance) and split (0 = all)
     max_per_instance: int = 0
+    #: the training set holds this many frames in all (0 = no such limit), spread evenly over the
+    #: trained (species, instance) pairs and over each one's frames; instead of max_per_instance for
+    #: training. The paper's species experiment keeps the training set's size fixed while the
+    #: number of species varies, so fewer species means more views of each tree, not less data.
+    train_frames_total: int = 0
 
 
 def split(refs: list[FrameRef], cfg: SplitConfig) -> tuple[list[FrameRef], list[FrameRef]]:
     by_species: dict[str, dict[str, list[FrameRef]]] = {}
     for r in refs:
         by_species.setdefault(r.species, {}).setdefault(r.instance, []).append(r)
-    train, test = [], []
+    train_sets: list[list[FrameRef]] = []
+    test: list[FrameRef] = []
     for species, insts in sorted(by_species.items()):
         names = sorted(insts, key=_natural)
         if cfg.test_instances == "last":
@@ -115,11 +121,17 @@ def split(refs: list[FrameRef], cfg: SplitConfig) -> tuple[list[FrameRef], list[
             else:
                 tr, te = frames, []
             if cfg.max_per_instance:
-                tr, te = _spread(tr, cfg.max_per_instance), _spread(te, cfg.max_per_instance)
-            if cfg.train_species is None or species in cfg.train_species:
-                train += tr
+                te = _spread(te, cfg.max_per_instance)
+                if not cfg.train_frames_total:
+                    tr = _spread(tr, cfg.max_per_instance)
+            if tr and (cfg.train_species is None or species in cfg.train_species):
+                train_sets.append(tr)
             test += te
-    return train, test
+    if cfg.train_frames_total and train_sets:
+        # the remainder goes to the first pairs, one frame each, so the total is exact where frames allow
+        per, extra = divmod(cfg.train_frames_total, len(train_sets))
+        train_sets = [_spread(tr, per + (i < extra)) for i, tr in enumerate(train_sets)]
+    return [r for tr in train_sets for r in tr], test
 
 
 def _natural(name: str):

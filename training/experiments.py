@@ -30,17 +30,17 @@ SCALES = {
               "split": {"max_per_instance": 2},
               "schedule": {"epochs": 1, "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 1, "batch_size": 2,
                            "max_steps_per_epoch": 2, "val_frames": 4},
-              "species_k": (1, 2), "combos": 1},
+              "species_k": (1, 2), "combos": 1, "species_train_frames": 3},
     "cpu": {"data": {"width": 128, "height": 106}, "model": {"width_mult": 0.25},
             "split": {"max_per_instance": 24},
             "schedule": {"epochs": 6, "epochs_rgb": 4, "epochs_depth": 4, "epochs_fused": 2, "batch_size": 4,
                          "lr": 0.02, "lr_rest": 0.02, "lr_rgb_encoder": 0.002, "lr_depth": 0.0002, "val_frames": 60},
-            "species_k": (1, 2, 3, 4, 5), "combos": 3},
+            "species_k": (1, 2, 3, 4, 5), "combos": 3, "species_train_frames": 240},
     "paper": {"data": {"width": 256, "height": 212}, "model": {"width_mult": 1.0},
               "split": {},
               "schedule": {"epochs": 40, "epochs_rgb": 30, "epochs_depth": 30, "epochs_fused": 10, "batch_size": 8,
                            "num_workers": 4},
-              "species_k": (1, 2, 3, 4, 5), "combos": 3},
+              "species_k": (1, 2, 3, 4, 5), "combos": 3, "species_train_frames": 5760},
 }
 
 
@@ -104,8 +104,10 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
                 tries += 1
             for j, combo in enumerate(sorted(combos)):
                 rn = f"species-{arch}-c{classes}-k{k}-{j}"
+                # the same number of training frames for every k, as in the paper (5760 there)
                 add(_run_cfg(rn, arch, "async", classes, "none", scale, data, out, seed,
-                             {"split": {"train_species": list(combo)}}),
+                             {"split": {"train_species": list(combo),
+                                        "train_frames_total": scale["species_train_frames"]}}),
                     {"arch": arch, "classes": classes, "k": k, "combo": list(combo)})
     return runs
 
