@@ -79,7 +79,7 @@ def latency_parts(frame, chain: list[str], sink_start_ns: int, sink_end_ns: int,
     return tuple(names), tuple(vals)
 
 
-def anatomy(names: tuple[str, ...], parts: list[tuple[int, ...]], totals: list[int], slowest: float = 0.01) -> dict:
+def latency_anatomy(names: tuple[str, ...], parts: list[tuple[int, ...]], totals: list[int], slowest: float = 0.01) -> dict:
     """Median of each part over all frames, and its mean over the slowest ``slowest`` share of
     them (at least one frame): what the p99 is made of."""
     a = np.asarray(parts, np.float64) / 1e6
@@ -138,7 +138,9 @@ class GraphMetrics:
         end = self.finished_ns or time.monotonic_ns()
         return (end - self.started_ns) / 1e9
 
-    def summary(self) -> dict:
+    def summary(self, anatomy: bool = True) -> dict:
+        """anatomy=False leaves out latency_anatomy: a live status line refreshed twice a second
+        should not hold the GIL for the ~6 ms per sink it costs over a full window."""
         with self._lock:
             stages = {}
             for name, m in self.stages.items():
@@ -155,8 +157,9 @@ class GraphMetrics:
                 if m.kind == "sink":
                     stages[name]["e2e_p50_ms"] = percentile_ms(m.e2e_ns, 50)
                     stages[name]["e2e_p99_ms"] = percentile_ms(m.e2e_ns, 99)
-                    if m.parts_ns and len(m.parts_ns) == len(m.e2e_ns):
-                        stages[name]["latency_anatomy"] = anatomy(m.parts_names, list(m.parts_ns), list(m.e2e_ns))
+                    if anatomy and m.parts_ns and len(m.parts_ns) == len(m.e2e_ns):
+                        stages[name]["latency_anatomy"] = latency_anatomy(m.parts_names, list(m.parts_ns),
+                                                                          list(m.e2e_ns))
             edges = {
                 name: {"policy": mb.policy, "capacity": mb.capacity, "drops": mb.drops, "max_depth": mb.max_depth}
                 for name, mb in self.edges.items()

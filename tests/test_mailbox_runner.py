@@ -221,7 +221,7 @@ def test_runner_does_not_spin_while_the_graph_drains(frame_factory):
 
 
 def test_latency_parts_split_the_total_exactly(frame_factory):
-    from edge.metrics import anatomy, latency_parts
+    from edge.metrics import latency_anatomy, latency_parts
 
     f = frame_factory(0)
     f.t_capture_ns = 1_000_000
@@ -237,7 +237,7 @@ def test_latency_parts_split_the_total_exactly(frame_factory):
     # 200 frames: the two slowest (1 %) are the ones whose infer call took long
     parts = [vals] * 198 + [tuple(v * 3 for v in vals), tuple(v * 5 for v in vals)]
     totals = [39_000_000] * 198 + [117_000_000, 195_000_000]
-    an = anatomy(names, parts, totals)
+    an = latency_anatomy(names, parts, totals)
     assert an["slowest_frames"] == 2 and an["slowest_total_ms"] == 156.0
     assert an["median_ms"]["infer"] == 20.0 and an["slowest_ms"]["infer"] == 80.0
 
@@ -262,7 +262,8 @@ def test_runner_shows_where_the_slowest_frames_waited(frame_factory):
     frames = [frame_factory(i) for i in range(40)]
     g = Graph(("src", Camera(frames, delay=0.01)), [("a", Slow(0.0)), ("stalls", StallsOnce())],
               [("out", Collect())])
-    s = GraphRunner(g, GraphOptions(mode="threaded", queue_size=64)).run()
+    runner = GraphRunner(g, GraphOptions(mode="threaded", queue_size=64))
+    s = runner.run()
     an = s["stages"]["out"]["latency_anatomy"]
     assert an["frames"] == 40 and an["slowest_frames"] == 1 and an["slowest_total_ms"] >= 180.0
     slow = an["slowest_ms"]
@@ -271,4 +272,7 @@ def test_runner_shows_where_the_slowest_frames_waited(frame_factory):
     assert slow["wait stalls"] + slow["stalls"] >= 180.0 and slow["stalls cpu"] < 20.0
     assert slow["a"] < 20.0 and an["median_ms"]["stalls"] < 20.0
     line = next(x for x in format_table(s).splitlines() if x.startswith("slowest 1 of 40 frames at out"))
+    # the live status line's summary leaves it out (it costs ms per sink over a full window)
+    light = runner.metrics.summary(anatomy=False)["stages"]["out"]
+    assert "latency_anatomy" not in light and light["e2e_p99_ms"] == s["stages"]["out"]["e2e_p99_ms"]
     assert "stalls " in line and "wait stalls" in line

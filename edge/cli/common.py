@@ -60,7 +60,7 @@ class StatusLine:
     def __call__(self, m: GraphMetrics) -> None:
         if not self.enabled:
             return
-        s = m.summary()
+        s = m.summary(anatomy=False)
         fps = "-" if s["fps"] is None else f"{s['fps']:.1f}"
         lat = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.1f}"
         q = s.get("quality", {})
