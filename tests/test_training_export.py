@@ -1,5 +1,6 @@
 """Export bundle (torch vs onnxruntime parity), `arborseg eval`, experiments, light --help."""
 import json
+import os
 import subprocess
 import sys
 
@@ -127,6 +128,21 @@ def test_experiment_smoke_writes_markdown_and_json(tmp_path):
     assert [r["run"] for r in body["runs"]] == ["table2-rgb-sync-c6-w", "table2-rgb-sync-c6-nw"]
     assert len(body["not_trained"]) == 12 and body["cells"] == 14
     assert "2 of 14 cells trained so far" in (out / "results.md").read_text()
+    # a cell's test report is computed once per trained model and re-read after that
+    cache = out / "runs" / "table2-rgb-sync-c6-w" / "experiment-eval.json"
+    doc = json.loads(cache.read_text())
+    assert doc["report"]["total_accuracy_tree"] == body["runs"][0]["metrics"]["total_accuracy_tree"]
+    doc["report"]["total_accuracy_tree"] = 0.123456
+    cache.write_text(json.dumps(doc))
+    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
+                 "--finished-only", "--no-progress", "--match=rgb-sync-c6-w$", timeout=600)
+    assert json.loads((out / "results.json").read_text())["runs"][0]["metrics"]["total_accuracy_tree"] == 0.123456
+    model = cache.parent / "model.pt"
+    os.utime(model, ns=(model.stat().st_atime_ns, model.stat().st_mtime_ns + 10**9))  # "retrained"
+    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
+                 "--finished-only", "--no-progress", "--match=rgb-sync-c6-w$", timeout=600)
+    again = json.loads((out / "results.json").read_text())["runs"][0]["metrics"]["total_accuracy_tree"]
+    assert again == body["runs"][0]["metrics"]["total_accuracy_tree"]
     p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", tmp_path / "none",
                  "--finished-only")
     assert p.returncode == 2 and "none of the 28 cells" in p.stderr

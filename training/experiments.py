@@ -151,7 +151,7 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
             print(f"[{i}/{len(runs)}] {cfg.run.name}  ({time.monotonic() - t0:.0f} s so far)", flush=True)
         if not trained:
             Trainer(cfg, run_dir, progress=progress).run()
-        rep = evaluate(run_dir)
+        rep = _evaluate_once(run_dir, evaluate)
         results.append({"key": key, "run": cfg.run.name, "metrics": {
             k: rep[k] for k in ("recall", "iou", "miou", "total_accuracy_tree", "pixel_accuracy", "images")},
             "groups": {g: {"total_accuracy_tree": s["total_accuracy_tree"], "miou": s["miou"]}
@@ -167,6 +167,27 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
         body["not_trained"] = skipped
         _write(out, body)
     return body
+
+
+def _evaluate_once(run_dir: Path, evaluate) -> dict:
+    """The test-split report of a cell, computed once per trained model: a grid that is resumed
+    or reported again (--finished-only) re-reads it instead of re-running the test split. The
+    cache names the model file's size and mtime; a retrained model is evaluated afresh."""
+    model = (run_dir / "model.pt").stat()
+    stamp = {"model_size": model.st_size, "model_mtime_ns": model.st_mtime_ns}
+    cache = run_dir / "experiment-eval.json"
+    if cache.exists():
+        try:
+            got = json.loads(cache.read_text())
+            if got.get("stamp") == stamp:
+                return got["report"]
+        except (ValueError, KeyError):
+            pass  # unreadable: evaluate again and rewrite it
+    rep = evaluate(run_dir)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"stamp": stamp, "report": rep}, default=float))
+    tmp.replace(cache)
+    return rep
 
 
 def _write(out: Path, body: dict) -> None:
