@@ -17,7 +17,8 @@ def create_session(onnx_path: Path, providers: list[str] | None = None, threads:
 
     ``spin``: let idle intra-op threads busy-wait for the next call. Off by default: on the
     companion computer's few cores a spinning worker takes the core that cleanup, HHA and the
-    sinks need between two network calls (bench pipeline with 2 threads: ~1-2 fps more without).
+    sinks need between two network calls (whole graph with 2 threads: 0.5-2 fps more without, in
+    two pairs of runs on the 2-core machine).
     """
     import onnxruntime as ort
 
