@@ -6,6 +6,7 @@ StageContext.count, which the runner routes to the stage's counters.
 from __future__ import annotations
 
 import collections
+import functools
 import threading
 import time
 from dataclasses import dataclass, field
@@ -66,17 +67,20 @@ def latency_parts(frame, chain: list[str], sink_start_ns: int, sink_end_ns: int,
     core or the GIL, CPU far above its median means the work itself got slower). Then the same
     three for the sink. The waits and calls add up to the total.
     """
-    names: list[str] = []
     vals: list[int] = []
     prev = frame.t_capture_ns
     for n in chain:
         start, end = frame.marks.get(n, (prev, prev))
-        names += [f"wait {n}", n, f"{n} cpu"]
         vals += [start - prev, end - start, frame.cpu_ns.get(n, 0)]
         prev = end
-    names += ["wait sink", "sink", "sink cpu"]
     vals += [sink_start_ns - prev, sink_end_ns - sink_start_ns, sink_cpu_ns]
-    return tuple(names), tuple(vals)
+    return _part_names(tuple(chain)), tuple(vals)
+
+
+@functools.lru_cache(maxsize=16)
+def _part_names(chain: tuple[str, ...]) -> tuple[str, ...]:
+    # the same for every frame of a graph: built once, not per frame and sink
+    return tuple(x for n in chain for x in (f"wait {n}", n, f"{n} cpu")) + ("wait sink", "sink", "sink cpu")
 
 
 def latency_anatomy(names: tuple[str, ...], parts: list[tuple[int, ...]], totals: list[int], slowest: float = 0.01) -> dict:

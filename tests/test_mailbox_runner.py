@@ -272,7 +272,7 @@ def test_runner_shows_where_the_slowest_frames_waited(frame_factory):
     assert slow["wait stalls"] + slow["stalls"] >= 180.0 and slow["stalls cpu"] < 20.0
     assert slow["a"] < 20.0 and an["median_ms"]["stalls"] < 20.0
     line = next(x for x in format_table(s).splitlines() if x.startswith("slowest 1 of 40 frames at out"))
+    assert "stalls " in line and "wait stalls" in line
     # the live status line's summary leaves it out (it costs ms per sink over a full window)
     light = runner.metrics.summary(anatomy=False)["stages"]["out"]
     assert "latency_anatomy" not in light and light["e2e_p99_ms"] == s["stages"]["out"]["e2e_p99_ms"]
-    assert "stalls " in line and "wait stalls" in line

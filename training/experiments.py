@@ -183,10 +183,10 @@ def _evaluate_once(run_dir: Path, evaluate) -> dict:
                 return got["report"]
         except (ValueError, KeyError):
             pass  # unreadable: evaluate again and rewrite it
+    from .train import _atomic_json
+
     rep = evaluate(run_dir)
-    tmp = cache.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"stamp": stamp, "report": rep}, default=float))
-    tmp.replace(cache)
+    _atomic_json(cache, {"stamp": stamp, "report": rep})
     return rep
 
 
