@@ -65,7 +65,12 @@ def test_listener_gets_the_hand_computed_hints():
         assert f["increment_f"] == pytest.approx(INC, abs=1e-5)
         assert f["angle_offset"] == pytest.approx(-HALF_FOV + INC / 2, abs=1e-5)
         assert (f["min_distance"], f["max_distance"], f["frame"], f["increment"]) == (30, 1000, 12, 5)
-        assert 0 <= e["age_ms"] < 500
+        assert e["age_ms"] >= 0  # time_usec is the capture stamp, never in the future
+    # The sink never sends a hint older than max_age_ms (500; its skip is tested below); the
+    # listener's age adds its own receive delay, which on a loaded 2-core box reached 504 ms
+    # once, so the bound holds for the median here, not for every message.
+    ages = sorted(e["age_ms"] for e in ods)
+    assert ages[len(ages) // 2] < 500
     # 2.5 s of frames at a 15 Hz send rate: never above the rate (each frame is sent at most once)
     assert 5 <= len(ods) <= 40
     hb = of_type(events, "HEARTBEAT")
