@@ -92,3 +92,36 @@ def test_lite0_imagenet_weights_load_into_rgb_and_depth_stems():
     d.load_imagenet()
     expect = sd["_conv_stem.weight"].mean(1, keepdim=True).repeat(1, 2, 1, 1)
     assert torch.allclose(d._conv_stem.weight, expect)
+
+
+@pytest.mark.parametrize("hw", [(37, 45), (53, 64)])
+def test_edge_lite_pooled_depth_branch(hw):
+    """depth_pool=2: the depth branch sees the input at half size (odd sizes included), the
+    logits keep the input size, and the unpooled branch's weights load unchanged."""
+    torch.manual_seed(0)
+    flat = build(spec("edge_lite"))
+    pooled = build(ModelSpec("edge_lite", 6, 3, pretrained=False, depth_pool=2))
+    pooled.load_state_dict(flat.state_dict())  # same parameters: a parameter-free pooling
+    # the pooling is an average: a depth input constant over each 2x2 block gives the
+    # unpooled branch's features of the half-size image
+    small = torch.randn(1, 3, 20, 24)
+    big = small.repeat_interleave(2, dim=2).repeat_interleave(2, dim=3)
+    flat.eval()
+    pooled.eval()
+    with torch.no_grad():
+        assert torch.allclose(pooled.depth_branch(big), flat.depth_branch(small), atol=1e-5)
+    pooled.train()  # compared first: the train-mode forward below moves BatchNorm's statistics
+    seen = []
+    pooled.depth_branch.encoder.register_forward_hook(lambda m, i, o: seen.append(tuple(i[0].shape[-2:])))
+    h, w = hw
+    rgb, depth = torch.randn(2, 3, h, w), torch.randn(2, 3, h, w)
+    out = pooled(rgb, depth)
+    assert out.shape == (2, 6, h, w)
+    assert seen == [(-(-h // 2), -(-w // 2))]  # ceil: the last odd row and column are kept
+    out.sum().backward()
+    assert all(p.grad is not None for p in pooled.depth_branch.parameters())
+
+
+def test_depth_pool_is_edge_lite_only():
+    with pytest.raises(ValueError, match="depth_pool"):
+        build(ModelSpec("rgb_hha", 6, 3, width_mult=0.125, pretrained=False, depth_pool=2))

@@ -86,6 +86,10 @@ def test_config_errors_name_the_key(toy, tmp_path):
         make(cfg_dict(toy, tmp_path, "x", model={"arch": "rgb"}, schedule={"mode": "async"}))
     with pytest.raises(ValueError, match=r"data\.num_classes"):
         make(cfg_dict(toy, tmp_path, "x", data={"num_classes": 5}))
+    with pytest.raises(ValueError, match=r"model\.depth_pool: expected 1, 2 or 4, got 3"):
+        make(cfg_dict(toy, tmp_path, "x", model={"arch": "edge_lite", "depth_pool": 3}))
+    with pytest.raises(ValueError, match=r"model\.depth_pool: only edge_lite"):
+        make(cfg_dict(toy, tmp_path, "x", model={"arch": "rgb_hha", "depth_pool": 2}))
     bad = tmp_path / "bad.toml"
     bad.write_text("[run\nname=1")
     with pytest.raises(ValueError, match="bad.toml: not valid TOML"):

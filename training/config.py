@@ -46,6 +46,9 @@ class ModelSection:
     arch: str = "edge_lite"
     width_mult: float = 1.0
     pretrained: bool = True
+    #: edge_lite only: the depth branch reads its input average-pooled by this factor (1 = off;
+    #: 2 = a quarter of its compute, see training.models.efficientnet_lite.Lite0Features)
+    depth_pool: int = 1
 
 
 @dataclass
@@ -106,6 +109,10 @@ class TrainConfig:
                              f"got {self.schedule.lr_drop_epoch} and {self.schedule.lr_drop_factor}")
         if self.model.arch not in ARCHS:
             raise ValueError(f"model.arch: unknown {self.model.arch!r}; choose one of {', '.join(ARCHS)}")
+        if self.model.depth_pool not in (1, 2, 4):
+            raise ValueError(f"model.depth_pool: expected 1, 2 or 4, got {self.model.depth_pool}")
+        if self.model.depth_pool != 1 and self.model.arch != "edge_lite":
+            raise ValueError(f"model.depth_pool: only edge_lite's depth branch can be pooled, not {self.model.arch!r}'s")
         if self.data.num_classes not in (4, 6):
             raise ValueError(f"data.num_classes: expected 6 or 4, got {self.data.num_classes}")
         if self.data.width < 8 or self.data.height < 8:

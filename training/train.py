@@ -86,7 +86,7 @@ def source_commit() -> str | None:
 
 def spec_of(cfg: TrainConfig) -> models.ModelSpec:
     return models.ModelSpec(cfg.model.arch, cfg.data.num_classes, cfg.depth_channels, cfg.model.width_mult,
-                            cfg.model.pretrained)
+                            cfg.model.pretrained, cfg.model.depth_pool)
 
 
 def phases_of(cfg: TrainConfig) -> list[tuple[str, int]]:

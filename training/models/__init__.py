@@ -40,6 +40,8 @@ class ModelSpec:
     #: load ImageNet weights into the RGB encoder where offline weights exist (edge_lite only;
     #: no VGG weights are available offline, so SegNet starts from scratch)
     pretrained: bool = True
+    #: edge_lite: average-pool the depth branch's input by this factor (1 = off)
+    depth_pool: int = 1
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -48,6 +50,8 @@ class ModelSpec:
             raise ValueError(f"num_classes: expected >= 2, got {self.num_classes}")
         if self.arch != "rgb" and self.depth_channels < 1:
             raise ValueError(f"depth_channels: {self.arch} needs a depth input (>= 1 channel)")
+        if self.depth_pool != 1 and self.arch != "edge_lite":
+            raise ValueError(f"depth_pool: only edge_lite's depth branch can be pooled, not {self.arch}'s")
         if self.arch == "rgb_ha" and self.depth_channels != 2:
             raise ValueError(f"depth_channels: rgb_ha reads the 2-channel HA encoding, got {self.depth_channels}")
         if self.arch == "rgb_hha" and self.depth_channels != 3:
@@ -69,7 +73,7 @@ def rgb_branch(spec: ModelSpec) -> nn.Module:
 
 def depth_branch(spec: ModelSpec) -> nn.Module:
     if spec.arch == "edge_lite":
-        b = Lite0Features(spec.depth_channels)
+        b = Lite0Features(spec.depth_channels, pool=spec.depth_pool)
         if spec.pretrained and lite0_weights_available():
             b.encoder.load_imagenet()  # stem from the mean RGB filter: a better start than random
         return b

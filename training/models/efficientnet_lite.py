@@ -125,16 +125,25 @@ class LightDecoder(nn.Module):
 
 
 class Lite0Features(nn.Module):
-    """Lite0 encoder + light decoder: features at 1/4 of the input size."""
+    """Lite0 encoder + light decoder: features at 1/4 of the input size, or at 1/(4 * pool)
+    when the input is average-pooled by ``pool`` first. The pooling has no parameters, so a
+    checkpoint of the unpooled branch loads as is (the edge model's depth branch: HHA is
+    smooth, the thin parts come from the RGB branch, and at pool 2 it costs a quarter)."""
 
-    def __init__(self, in_channels: int = 3, width: int = 64) -> None:
+    def __init__(self, in_channels: int = 3, width: int = 64, pool: int = 1) -> None:
         super().__init__()
+        if pool < 1:
+            raise ValueError(f"pool: expected >= 1, got {pool}")
         self.encoder = Lite0Encoder(in_channels)
         self.decoder = LightDecoder(width=width)
         self.out_channels = width
-        self.out_stride = 4
+        self.pool = int(pool)
+        self.out_stride = 4 * self.pool
 
     def forward(self, x):
+        if self.pool > 1:
+            # ceil_mode: odd sizes keep their last row/column instead of dropping it
+            x = F.avg_pool2d(x, self.pool, ceil_mode=True)
         return self.decoder(self.encoder(x))
 
     def encoder_parameters(self):
