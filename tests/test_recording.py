@@ -53,6 +53,26 @@ def test_png_encoding_uses_run_length_matching(frame_factory):
     assert ok and ours != default.tobytes() and len(ours) < len(default)
     depth = depth_to_png16(frame_factory(0).depth, 1000.0)
     assert np.array_equal(decode_png(encode_png(depth, 1), "depth", kind="depth16"), depth)
+    # row filters, read from the decompressed IDAT: labels use "up" (2) on every row, depth
+    # keeps libpng's per-row choice (its smooth rows pick Paeth / average / sub, not one type)
+    assert set(png_row_filters(ours, labels.shape)) == {2}
+    assert len(set(png_row_filters(encode_png(depth, 1), depth.shape, 2))) > 1
+
+
+def png_row_filters(png: bytes, shape, bytes_per_px: int = 1) -> list[int]:
+    import struct
+    import zlib
+
+    pos, idat = 8, b""
+    while pos < len(png):
+        n, kind = struct.unpack(">I4s", png[pos:pos + 8])
+        if kind == b"IDAT":
+            idat += png[pos + 8:pos + 8 + n]
+        pos += 12 + n
+    raw = zlib.decompress(idat)
+    stride = 1 + shape[1] * bytes_per_px
+    assert len(raw) == stride * shape[0]
+    return [raw[r * stride] for r in range(shape[0])]
 
 
 def test_depth_codec_units():

@@ -46,6 +46,12 @@ def encode_png(img: np.ndarray, level: int = 1) -> bytes:
         # which run-length matching finds at once: labels 28-50 % and depth 7-26 % smaller, and
         # faster to encode (docs/benchmarks.md). Colour images gain nothing from it (+3 %).
         params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+        if img.dtype == np.uint8:
+            # Label maps: the "up" row filter alone turns every row that repeats the one above
+            # into zeros; libpng's per-row search over all five filters costs 3x the time for
+            # the same size (512x424: 0.34 vs 1.12 ms, 1344 vs 1347 B). Depth keeps the search:
+            # its smooth gradients need Paeth/average (with "up" alone it grew 2-8x).
+            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), params)
     if not ok:
         raise FrameError(f"PNG encoding failed for an array of {img.dtype} {img.shape}")
