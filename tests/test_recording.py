@@ -54,9 +54,11 @@ def test_png_encoding_uses_run_length_matching(frame_factory):
     depth = depth_to_png16(frame_factory(0).depth, 1000.0)
     assert np.array_equal(decode_png(encode_png(depth, 1), "depth", kind="depth16"), depth)
     # row filters, read from the decompressed IDAT: labels use "up" (2) on every row, depth
-    # keeps libpng's per-row choice (its smooth rows pick Paeth / average / sub, not one type)
+    # Paeth (4); libpng's default search mixes types row by row
     assert set(png_row_filters(ours, labels.shape)) == {2}
-    assert len(set(png_row_filters(encode_png(depth, 1), depth.shape, 2))) > 1
+    assert set(png_row_filters(encode_png(depth, 1), depth.shape, 2)) == {4}
+    ok, searched = cv2.imencode(".png", depth, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    assert len(set(png_row_filters(searched.tobytes(), depth.shape, 2))) > 1
 
 
 def png_row_filters(png: bytes, shape, bytes_per_px: int = 1) -> list[int]:

@@ -46,12 +46,13 @@ def encode_png(img: np.ndarray, level: int = 1) -> bytes:
         # which run-length matching finds at once: labels 28-50 % and depth 7-26 % smaller, and
         # faster to encode (docs/benchmarks.md). Colour images gain nothing from it (+3 %).
         params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-        if img.dtype == np.uint8:
-            # Label maps: the "up" row filter alone turns every row that repeats the one above
-            # into zeros; libpng's per-row search over all five filters costs 3x the time for
-            # the same size (512x424: 0.34 vs 1.12 ms, 1344 vs 1347 B). Depth keeps the search:
-            # its smooth gradients need Paeth/average (with "up" alone it grew 2-8x).
-            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+        # One row filter instead of libpng's per-row search over all five (the search is most
+        # of the encode time and picks these anyway): label maps "up", which turns every row
+        # that repeats the one above into zeros; depth Paeth, which predicts its smooth
+        # gradients. Sizes within 3 % of the search's, encode 0.30-0.45x (labels) and
+        # 0.67-0.84x (depth) the time, sim trees and the bench scene (docs/benchmarks.md).
+        filt = cv2.IMWRITE_PNG_FILTER_UP if img.dtype == np.uint8 else cv2.IMWRITE_PNG_FILTER_PAETH
+        params += [cv2.IMWRITE_PNG_FILTER, filt]
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), params)
     if not ok:
         raise FrameError(f"PNG encoding failed for an array of {img.dtype} {img.shape}")
