@@ -17,6 +17,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "zenoh": ("edge.bench.zenoh", "labels published at 30 Hz over zenoh, received in another process: latency"),
     "cameras": ("edge.bench.cameras", "camera sources' host-side conversion (oakd, kinect2) and the fast OAK probe"),
     "mavlink": ("edge.bench.mavlink", "hint rates and hint age at send: scene at 30 fps -> mavlink sink -> monitor"),
+    "host": ("edge.bench.host", "this machine's own tail: fixed work on one thread, alone and with the other cores busy"),
 }
 
 
