@@ -5,6 +5,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from edge.recording import RecordingReader
 
 from conftest import PY, ROOT, arborseg
@@ -107,12 +109,17 @@ def test_config_error_exit_status(tmp_path):
 
 
 def test_bench_pipeline_json():
-    p = arborseg("bench", "pipeline", "--json", "--size", "96x80", "--frames", "40", "--unique", "2", timeout=300)
+    p = arborseg("bench", "pipeline", "--json", "--size", "96x80", "--frames", "40", "--unique", "2",
+                 "--host-seconds", "0.4", timeout=300)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     for k in ("name", "median_ms", "p99_ms", "fps"):
         assert k in r
     assert r["name"] == "pipeline" and r["frames"] == 40 and r["runner_overhead_threaded_median_ms"] >= 0
+    # the host's own tail, measured before the whole graph with the default bundle
+    for phase in ("alone", "others_busy"):
+        h = r["host"][phase]
+        assert h["n"] > 10 and h["tail_ratio"] == pytest.approx(h["wall_p99_ms"] / h["wall_median_ms"])
 
 
 def test_plugin_benches_are_listed_under_bench():

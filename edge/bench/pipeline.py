@@ -74,6 +74,9 @@ def add_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads of the infer stage (default 1)")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE", dest="overrides",
                    help="override the shipped config of the whole-graph measurement (e.g. graph.queue_size=2)")
+    p.add_argument("--host-seconds", type=float, default=3.0,
+                   help="before the whole graph, time the host's own tail for this long per phase "
+                        "(`arborseg bench host`; default 3, 0 skips it)")
     p.add_argument("--baseline-onnx", metavar="FILE",
                    help="the paper's SegNet + HHA-net as ONNX (python -m training.paper_onnx FILE) to time in this run")
 
@@ -152,6 +155,9 @@ def run(args) -> dict:
         "runner_overhead_*: per frame, source->3 pass-through stages->sink, time outside stage code",
     )
     if args.bundle != "none" and Path(args.bundle).exists():
+        if args.host_seconds > 0:
+            # the graph's p99 read against the host's, measured minutes apart at most
+            result["host"] = host_tail(args.host_seconds)
         with tempfile.TemporaryDirectory() as tmp:
             g = full_graph(frames, args.bundle, args.fps, args.seconds, args.threads, Path(tmp), args.overrides)
         zen, inf = g["stages"]["zenoh"], g["stages"]["infer"]
@@ -178,6 +184,18 @@ def run(args) -> dict:
             result["ratio_paper_to_our_infer"] = base["median_ms"] / inf["p50_ms"]
             result["ratio_paper_to_our_frame_period"] = base["median_ms"] * (zen["fps"] or 0) / 1000.0
     return result
+
+
+def host_tail(seconds: float) -> dict:
+    """`arborseg bench host`'s two phases, p99 / median of fixed work alone and with the other
+    cores busy (edge.bench.host)."""
+    from types import SimpleNamespace
+
+    from .host import run as host_run
+
+    r = host_run(SimpleNamespace(seconds=seconds, passes=20))
+    return {phase: {k: r[phase][k] for k in ("n", "wall_median_ms", "wall_p99_ms", "tail_ratio")}
+            for phase in ("alone", "others_busy")}
 
 
 # -- the whole graph with a model bundle --------------------------------------------------------
