@@ -5,9 +5,9 @@ dedicated cores runs the same numpy work in the same time every frame; a shared 
 not, and the guest cannot see why (no steal time is reported). This bench times one fixed
 workload (element-wise passes over a 512x424 float32 frame, ~2 ms) on one thread, first
 with the machine otherwise as it is ("alone"), then while other processes keep the other
-cores busy ("others busy", one process per remaining core sorting 8 MB with numpy). Per call it keeps
-the wall time and the thread's CPU time: when the CPU time of the same work inflates, the
-core itself ran slower (host contention), not our scheduling.
+cores busy ("others busy", one process per remaining core sorting 8 MB with numpy). Per
+call it keeps the wall time and the thread's CPU time: when the CPU time of the same work
+inflates, the core itself ran slower (host contention), not our scheduling.
 
 Headline figures (median_ms, p99_ms, fps) are the "others busy" wall times, the case a
 loaded graph meets; tail_ratio = p99 / median.
@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-# the other cores' load: numpy sorting 8 MB over and over, memory traffic like the graph's
-# other stages (a pure-Python spinner, all in cache, inflated the tail half as much)
+# the other cores' load: numpy sorting 8 MB over and over, memory traffic like that of the
+# graph's other stages rather than a spinner that stays in its core's cache
 SPIN = ("import time, numpy as np\nx = np.random.default_rng(0).random(1 << 20)\nt = time.monotonic() + {s}\n"
         "while time.monotonic() < t:\n    np.sort(x)\n")
 
