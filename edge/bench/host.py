@@ -67,23 +67,29 @@ def summary(wall: np.ndarray, cpu: np.ndarray) -> dict:
             "cpu_p99_ms": float(np.percentile(cpu, 99)), "tail_ratio": float(np.percentile(wall, 99)) / med}
 
 
-def run(args) -> dict:
-    if args.seconds <= 0 or args.passes < 1:
-        raise ValueError(f"--seconds must be > 0 and --passes >= 1, got {args.seconds} and {args.passes}")
-    call = fixed_work(args.passes)
-    alone = summary(*sample(call, args.seconds))
+def measure(seconds: float, passes: int = 20) -> dict:
+    """The two phases: {"alone": summary, "others_busy": summary + spinners_running, "spinners": N}."""
+    if seconds <= 0 or passes < 1:
+        raise ValueError(f"--seconds must be > 0 and --passes >= 1, got {seconds} and {passes}")
+    call = fixed_work(passes)
+    alone = summary(*sample(call, seconds))
     others = max(1, (os.cpu_count() or 2) - 1)
-    spinners = [subprocess.Popen([sys.executable, "-c", SPIN.format(s=args.seconds + 5.0)]) for _ in range(others)]
+    spinners = [subprocess.Popen([sys.executable, "-c", SPIN.format(s=seconds + 5.0)]) for _ in range(others)]
     try:
         time.sleep(0.3)  # the spinners are running before the first timed call
-        busy = summary(*sample(call, args.seconds))
+        busy = summary(*sample(call, seconds))
         busy["spinners_running"] = sum(p.poll() is None for p in spinners)  # all through the phase
     finally:
         for p in spinners:
             p.kill()
             p.wait()
+    return {"alone": alone, "others_busy": busy, "spinners": others}
+
+
+def run(args) -> dict:
+    m = measure(args.seconds, args.passes)
+    busy = m["others_busy"]
     return {"name": "host", "median_ms": busy["wall_median_ms"], "p99_ms": busy["wall_p99_ms"],
-            "fps": 1000.0 / busy["wall_median_ms"], "cores": os.cpu_count(), "spinners": others,
-            "alone": alone, "others_busy": busy,
+            "fps": 1000.0 / busy["wall_median_ms"], "cores": os.cpu_count(), **m,
             "note": "fixed work on one thread; cpu_* inflating with wall_* means the core ran slower (host), "
                     "not that the thread waited"}

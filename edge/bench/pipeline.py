@@ -189,12 +189,10 @@ def run(args) -> dict:
 def host_tail(seconds: float) -> dict:
     """`arborseg bench host`'s two phases, p99 / median of fixed work alone and with the other
     cores busy (edge.bench.host)."""
-    from types import SimpleNamespace
+    from .host import measure
 
-    from .host import run as host_run
-
-    r = host_run(SimpleNamespace(seconds=seconds, passes=20))
-    return {phase: {k: r[phase][k] for k in ("n", "wall_median_ms", "wall_p99_ms", "tail_ratio")}
+    m = measure(seconds)
+    return {phase: {k: m[phase][k] for k in ("n", "wall_median_ms", "wall_p99_ms", "tail_ratio")}
             for phase in ("alone", "others_busy")}
 
 
