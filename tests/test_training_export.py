@@ -18,12 +18,13 @@ from training.train import Trainer, load_model  # noqa: E402
 
 # name -> (arch, schedule, extra model keys)
 RUNS = {"edge_lite": ("edge_lite", "async", {}), "rgb": ("rgb", "sync", {}),
-        "edge_lite_pool2": ("edge_lite", "async", {"depth_pool": 2})}
+        "edge_lite_pool2": ("edge_lite", "async", {"depth_pool": 2}),
+        "edge_lite_fine": ("edge_lite", "async", {"fine_head": True})}
 # odd sizes everywhere; the pooled depth branch at 75x91 (38x46 after pooling). At 37x45 its
 # 3-step toy training gave torch / onnxruntime logits 0.01 apart and 0.9 % of labels flipped,
 # likely float32 summation order amplified by BatchNorm gains up to 150 on dead channels (the
 # pooling itself exports exactly; the same run at 75x91 agrees on every pixel, logits 7e-7)
-SIZES = {"edge_lite": (37, 45), "rgb": (37, 45), "edge_lite_pool2": (75, 91)}
+SIZES = {"edge_lite": (37, 45), "rgb": (37, 45), "edge_lite_pool2": (75, 91), "edge_lite_fine": (37, 45)}
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +48,7 @@ def ort_labels(sess, feeds):
     return sess.run(["logits"], feeds)[0].argmax(1)
 
 
-@pytest.mark.parametrize("name", ["edge_lite", "rgb", "edge_lite_pool2"])
+@pytest.mark.parametrize("name", ["edge_lite", "rgb", "edge_lite_pool2", "edge_lite_fine"])
 def test_export_bundle_and_parity(runs, tmp_path, name):
     arch = RUNS[name][0]
     h, w = SIZES[name]
@@ -60,6 +61,7 @@ def test_export_bundle_and_parity(runs, tmp_path, name):
         assert key in meta, key
     assert meta["architecture"]["arch"] == arch
     assert meta["architecture"]["spec"]["depth_pool"] == (2 if name == "edge_lite_pool2" else 1)
+    assert meta["architecture"]["spec"]["fine_head"] == (name == "edge_lite_fine")
     assert meta["classes"]["names"] == ["ground", "sky", "trunk", "branch", "twig", "leaf"]
     sess = ort.InferenceSession(str(bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     names = [i.name for i in sess.get_inputs()]

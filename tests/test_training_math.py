@@ -195,3 +195,41 @@ def test_six_class_confusion_merges_into_wood_and_leaf():
     m = merge_to_four(cm6)
     assert m.tolist() == [[7, 0, 0, 0], [0, 0, 0, 0], [0, 0, 15, 5], [0, 0, 0, 20]]
     assert summarize(m, ["ground", "sky", "wood", "leaf"])["total_accuracy_tree"] == 35 / 40
+
+
+# -- the output-stride ceiling (training.ceiling) ------------------------------------------
+def test_stride_oracle_keeps_aligned_blocks_and_loses_sub_block_lines():
+    from training.ceiling import ceiling, oracle_labels, report
+
+    square = np.zeros((16, 16), np.uint8)
+    square[4:12, 4:12] = 2  # two by two blocks of 4x4: bilinear scores round only its 4 corner pixels
+    got = oracle_labels(square, 4, 6)
+    lost = (square == 2) & (got != 2)
+    assert lost.sum() == 4 and all(lost[r, c] for r in (4, 11) for c in (4, 11))
+    assert ((got == 2) <= (square == 2)).all()  # and no background pixel turns trunk
+    line = np.zeros((12, 16), np.uint8)
+    line[:, 9] = 4  # 1 px wide: a quarter of its blocks' area, background wins everywhere
+    assert np.array_equal(oracle_labels(line, 4, 6), np.zeros_like(line))
+    assert np.array_equal(oracle_labels(line, 1, 6), line)
+    # void counts for no class: a block half void, half leaf is all leaf
+    half = np.zeros((8, 8), np.uint8)
+    half[:4, :4] = VOID
+    half[:4, 4:] = 5
+    assert (oracle_labels(half, 4, 6)[:4, 4:] == 5).all()
+    cms = ceiling([line, square], [1, 4])
+    rep = report(cms)
+    assert rep["1"]["six"]["total_accuracy_tree"] == 1.0
+    # stride 4: the 12 line pixels lost, 60 of the square's 64 kept
+    assert rep["4"]["six"]["total_accuracy_tree"] == pytest.approx(60 / 76)
+    assert rep["4"]["six"]["recall"]["twig"] == 0.0 and rep["4"]["six"]["recall"]["trunk"] == pytest.approx(60 / 64)
+    # four classes: trunk and twig are both wood, the twig is still lost
+    assert rep["4"]["four"]["recall"]["wood"] == pytest.approx(60 / 76)
+
+
+def test_stride_oracle_rejects_bad_input():
+    from training.ceiling import oracle_labels
+
+    with pytest.raises(ValueError, match="stride: expected >= 1"):
+        oracle_labels(np.zeros((4, 4), np.uint8), 0, 6)
+    with pytest.raises(ValueError, match=r"expected an HxW image, got shape \(4, 4, 3\)"):
+        oracle_labels(np.zeros((4, 4, 3), np.uint8), 2, 6)

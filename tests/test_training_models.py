@@ -14,11 +14,11 @@ def spec(arch, k=6):
     return ModelSpec(arch, k, DEFAULT_DEPTH_CHANNELS[arch], width_mult=0.125, pretrained=False)
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", ARCHS + ("edge_lite_fine",))
 @pytest.mark.parametrize("hw", [(37, 45), (53, 64)])
 def test_forward_backward_odd_sizes(arch, hw):
     torch.manual_seed(0)
-    s = spec(arch)
+    s = spec(arch) if arch != "edge_lite_fine" else ModelSpec("edge_lite", 6, 3, pretrained=False, fine_head=True)
     m = build(s)
     h, w = hw
     rgb = torch.randn(2, 3, h, w)
@@ -125,3 +125,46 @@ def test_edge_lite_pooled_depth_branch(hw):
 def test_depth_pool_is_edge_lite_only():
     with pytest.raises(ValueError, match="depth_pool"):
         build(ModelSpec("rgb_hha", 6, 3, width_mult=0.125, pretrained=False, depth_pool=2))
+
+
+def _one_pixel_twig_iou(fine: bool, steps: int = 40) -> float:
+    """Fit one image whose only twig is a 1-px column between two stride-4 sample points."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    m = build(ModelSpec("edge_lite", 6, 3, pretrained=False, fine_head=fine))
+    g = torch.Generator().manual_seed(1)
+    rgb, depth = torch.randn(1, 3, 32, 40, generator=g), torch.randn(1, 3, 32, 40, generator=g)
+    labels = torch.zeros(1, 32, 40, dtype=torch.long)
+    labels[:, :, 19] = 4
+    rgb[:, :, :, 19] += 2.0  # the twig is plain to see in the image
+    opt = torch.optim.Adam(m.parameters(), 1e-2)
+    for _ in range(steps):
+        out = m(rgb, depth)
+        loss = F.cross_entropy(out, labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pred = out.detach().argmax(1)
+    return float(((pred == 4) & (labels == 4)).sum()) / float(((pred == 4) | (labels == 4)).sum().clamp(min=1))
+
+
+def test_fine_head_starts_as_the_plain_model_and_resolves_one_pixel_twigs():
+    """The fine head's last conv starts at zero: a plain edge model's weights loaded into it
+    give the same logits. Trained on a 1-px twig the stride-4 output cannot place (its
+    bilinear scores change linearly between samples 4 px apart), the head fits it."""
+    torch.manual_seed(0)
+    plain = build(spec("edge_lite")).eval()
+    fine = build(ModelSpec("edge_lite", 6, 3, pretrained=False, fine_head=True)).eval()
+    res = fine.load_state_dict(plain.state_dict(), strict=False)
+    assert not res.unexpected_keys and res.missing_keys and all(k.startswith("refine.") for k in res.missing_keys)
+    rgb, depth = torch.randn(1, 3, 37, 45), torch.randn(1, 3, 37, 45)
+    with torch.no_grad():
+        assert torch.equal(fine(rgb, depth), plain(rgb, depth))
+    assert _one_pixel_twig_iou(fine=False) < 0.2
+    assert _one_pixel_twig_iou(fine=True) > 0.9
+
+
+def test_fine_head_is_edge_lite_only():
+    with pytest.raises(ValueError, match="fine_head: only edge_lite"):
+        build(ModelSpec("rgb_hha", 6, 3, width_mult=0.125, pretrained=False, fine_head=True))

@@ -236,3 +236,55 @@ def test_step_decay_of_the_learning_rates_by_epoch_and_across_a_resume(toy, tmp_
     assert ep[0]["lr"]["rest"] == pytest.approx(1e-2) and ep[0]["lr"]["depth"] == pytest.approx(1e-4)
     with pytest.raises(ValueError, match="lr_drop_epoch"):
         make(cfg_dict(toy, tmp_path, "bad", schedule={"lr_drop_factor": 0.0})).validate()
+
+
+def test_ceiling_cli_scores_the_test_split_like_the_pure_function(toy):
+    from edge.recording.codec import read_png
+    from training.ceiling import ceiling, report
+
+    p = arborseg("ceiling", toy, "--stride", "4,1,2", "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    rep = json.loads(p.stdout)
+    refs, readers = index_frames(toy)
+    _, test = split(refs, SplitConfig())
+    assert rep["frames"] == len(test) and sorted(rep["strides"]) == ["1", "2", "4"]
+    labels = [read_png(Path(r.recording) / readers[r.recording].entries[r.index]["labels"], "label8") for r in test]
+    want = report(ceiling(labels, [1, 2, 4]))
+    for s in ("1", "2", "4"):
+        assert rep["strides"][s]["six"]["total_accuracy_tree"] == pytest.approx(want[s]["six"]["total_accuracy_tree"])
+    assert rep["strides"]["1"]["six"]["total_accuracy_tree"] == 1.0
+    assert rep["strides"]["4"]["six"]["total_accuracy_tree"] < 1.0  # the toy tree has sub-block parts
+    bad = arborseg("ceiling", toy, "--stride", "0,4")
+    assert bad.returncode == 2 and "strides must be integers >= 1" in bad.stderr
+    none = arborseg("ceiling", toy / "nowhere")
+    assert none.returncode == 2 and "does not exist" in none.stderr
+
+
+def test_init_from_seeds_the_fused_model_and_names_what_does_not_fit(toy, tmp_path):
+    from training import models
+    from training.train import init_from_file
+
+    base = make(cfg_dict(toy, tmp_path, "plain", model={"arch": "edge_lite"},
+                         schedule={"mode": "async", "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 1}))
+    rd = Path(Trainer(base, progress=False).run()["run_dir"])
+    plain = torch.load(rd / "model.pt", weights_only=True)["model"]
+    cfg = make(cfg_dict(toy, tmp_path, "fine", model={"arch": "edge_lite", "fine_head": True,
+                                                     "init_from": str(rd / "model.pt")},
+                        schedule={"mode": "async", "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 1}))
+    t = Trainer(cfg, progress=False)
+    done = {w: models.build_single(t.spec, w) for w in ("rgb", "depth")}
+    fused = t.start_model("fused", done)
+    own = fused.state_dict()
+    assert all(torch.equal(own[k], v) for k, v in plain.items())  # every plain tensor copied
+    assert set(own) - set(plain) and all(k.startswith("refine.") for k in set(own) - set(plain))
+    # a 4-class model: the classifier's shape differs, named with both shapes
+    four = models.build(models.ModelSpec("edge_lite", 4, 3, pretrained=False))
+    with pytest.raises(ValueError, match=r"classifier\.weight has shape \(6, 64, 1, 1\), this model \(4, 64, 1, 1\)"):
+        init_from_file(four, rd / "model.pt")
+    other = models.build(models.ModelSpec("rgb_hha", 6, 3, width_mult=0.125, pretrained=False))
+    with pytest.raises(ValueError, match="tensors this model lacks .*another architecture"):
+        init_from_file(other, rd / "model.pt")
+    with pytest.raises(ValueError, match=r"model\.init_from: .*nope\.pt is not a file"):
+        make(cfg_dict(toy, tmp_path, "x", model={"arch": "edge_lite", "init_from": str(tmp_path / "nope.pt")}))
+    with pytest.raises(ValueError, match=r"model\.fine_head: only edge_lite"):
+        make(cfg_dict(toy, tmp_path, "x", model={"arch": "rgb_hha", "fine_head": True}))

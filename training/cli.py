@@ -1,4 +1,4 @@
-"""CLI verbs of the training package: `arborseg train`, `arborseg eval`, `arborseg export`.
+"""CLI verbs of the training package: `arborseg train`, `arborseg eval`, `arborseg export`, `arborseg ceiling`.
 
 Each register_* adds its parser to the arborseg subparsers; torch and the training
 modules are imported only inside the verb functions, so `arborseg --help` stays light.
@@ -167,6 +167,44 @@ def _eval(args) -> int:
         return _fail(str(exc))
     write(rep, Path(args.out) if args.out else Path(args.run) / "eval.json")
     print(json.dumps(rep) if args.json else markdown(rep))
+    return 0
+
+
+def _strides(text: str) -> list[int]:
+    try:
+        out = sorted({int(x) for x in text.split(",") if x.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected strides such as 2,4,8, got {text!r}") from None
+    if not out or out[0] < 1:
+        raise argparse.ArgumentTypeError(f"strides must be integers >= 1, got {text!r}")
+    return out
+
+
+def register_ceiling(sub) -> None:
+    p = sub.add_parser("ceiling", help="the accuracy a network with output stride s can at best reach on a dataset",
+                       description="Oracle per output stride: the labels' own class shares per s x s block, "
+                                   "upsampled bilinearly as the networks do, argmax; scored like `arborseg eval` "
+                                   "(training/ceiling.py).")
+    p.add_argument("data", help="a recording or a folder of recordings with labels")
+    p.add_argument("--stride", type=_strides, default=[1, 2, 4, 8], metavar="S,S,...",
+                   help="output strides to score (default 1,2,4,8; the edge model's is 4)")
+    p.add_argument("--split", default="test", help="test (default: the held-out last instance of every species), "
+                   "train or all")
+    p.add_argument("--every", type=int, default=1, help="read every N-th frame of the split")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_ceiling)
+
+
+def _ceiling(args) -> int:
+    from .ceiling import markdown, run
+
+    if args.every < 1:
+        return _fail(f"--every: must be >= 1, got {args.every}")
+    try:
+        rep = run(args.data, args.stride, args.split, args.every, progress=not args.json)
+    except (ValueError, OSError) as exc:
+        return _fail(str(exc))
+    print(json.dumps(rep) if args.json else markdown(rep["strides"], rep["frames"], rep["root"]))
     return 0
 
 

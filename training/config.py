@@ -49,6 +49,12 @@ class ModelSection:
     #: edge_lite only: the depth branch reads its input average-pooled by this factor (1 = off;
     #: 2 = a quarter of its compute, see training.models.efficientnet_lite.Lite0Features)
     depth_pool: int = 1
+    #: edge_lite only: refine the fused stride-4 output to the input's resolution (the stride-2
+    #: encoder features and the image as skips; training.models.nets.FineRefinement)
+    fine_head: bool = False
+    #: a model.pt or a checkpoint whose tensors start the fused (async) or full (sync) model,
+    #: e.g. to fine-tune a finished run with a fine head; tensors the file lacks start fresh
+    init_from: str = ""
 
 
 @dataclass
@@ -113,6 +119,10 @@ class TrainConfig:
             raise ValueError(f"model.depth_pool: expected 1, 2 or 4, got {self.model.depth_pool}")
         if self.model.depth_pool != 1 and self.model.arch != "edge_lite":
             raise ValueError(f"model.depth_pool: only edge_lite's depth branch can be pooled, not {self.model.arch!r}'s")
+        if self.model.fine_head and self.model.arch != "edge_lite":
+            raise ValueError(f"model.fine_head: only edge_lite has a stride-4 output to refine, not {self.model.arch!r}")
+        if self.model.init_from and not Path(self.model.init_from).is_file():
+            raise ValueError(f"model.init_from: {self.model.init_from} is not a file (a run's model.pt or a checkpoint)")
         if self.data.num_classes not in (4, 6):
             raise ValueError(f"data.num_classes: expected 6 or 4, got {self.data.num_classes}")
         if self.data.width < 8 or self.data.height < 8:

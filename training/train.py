@@ -86,7 +86,7 @@ def source_commit() -> str | None:
 
 def spec_of(cfg: TrainConfig) -> models.ModelSpec:
     return models.ModelSpec(cfg.model.arch, cfg.data.num_classes, cfg.depth_channels, cfg.model.width_mult,
-                            cfg.model.pretrained, cfg.model.depth_pool)
+                            cfg.model.pretrained, cfg.model.depth_pool, cfg.model.fine_head)
 
 
 def phases_of(cfg: TrainConfig) -> list[tuple[str, int]]:
@@ -205,6 +205,16 @@ class Trainer:
             return models.build_single(self.spec, phase)
         return models.fuse(self.spec, done["rgb"], done["depth"])
 
+    def start_model(self, phase: str, done: dict):
+        """The phase's model before training; model.init_from seeds the fused or full model
+        (a checkpoint of this phase, when there is one, replaces it afterwards)."""
+        model = self.new_model(phase, done)
+        if phase in ("fused", "full") and self.cfg.model.init_from:
+            fresh = init_from_file(model, Path(self.cfg.model.init_from))
+            log.info("model.init_from %s: %d tensors start fresh%s", self.cfg.model.init_from, len(fresh),
+                     f" ({', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''})" if fresh else "")
+        return model
+
     def ckpt(self, phase: str, kind: str) -> Path:
         return self.run_dir / "checkpoints" / f"{phase}-{kind}.pt"
 
@@ -214,7 +224,7 @@ class Trainer:
         done: dict = {}
         model = None
         for phase, epochs in phases_of(self.cfg):
-            model = self.new_model(phase, done)
+            model = self.start_model(phase, done)
             final = self.ckpt(phase, "final")
             if final.exists() and self.phase_complete(phase, epochs):
                 model.load_state_dict(torch.load(final, map_location="cpu", weights_only=True)["model"])
@@ -408,6 +418,28 @@ def _atomic_torch(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+def init_from_file(model: torch.nn.Module, path: Path) -> list[str]:
+    """Copy the tensors of ``path`` (a run's model.pt, a PHASE-*.pt checkpoint or a bare state
+    dict) into ``model``; returns the model's keys the file lacks, which keep their fresh
+    values. A key the model does not have, or a shape that differs, is an error that names it:
+    the file is then of another architecture."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and isinstance(state.get("model"), dict):
+        state = state["model"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"model.init_from: {path} holds no state dict (expected a model.pt or a checkpoint)")
+    own = model.state_dict()
+    extra = sorted(set(state) - set(own))
+    if extra:
+        raise ValueError(f"model.init_from: {path} has {len(extra)} tensors this model lacks "
+                         f"({', '.join(extra[:4])}{' ...' if len(extra) > 4 else ''}): another architecture?")
+    for k, v in state.items():
+        if v.shape != own[k].shape:
+            raise ValueError(f"model.init_from: {path}: {k} has shape {tuple(v.shape)}, this model {tuple(own[k].shape)}")
+    model.load_state_dict(state, strict=False)
+    return sorted(set(own) - set(state))
 
 
 def load_model(run_dir: str | Path):

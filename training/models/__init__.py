@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 from torch import nn
 
-from .efficientnet_lite import Lite0Features, lite0_weights_available
+from .efficientnet_lite import Lite0Encoder, Lite0Features, lite0_weights_available
 from .hhanet import HHANet
-from .nets import BranchNet, LateFusion, ScaledInput
+from .nets import BranchNet, FineLateFusion, LateFusion, ScaledInput
 from .segnet import SegNetFeatures
 
 ARCHS = ("rgb", "rgbd_early", "rgb_hha", "rgb_ha", "edge_lite")
@@ -42,6 +42,8 @@ class ModelSpec:
     pretrained: bool = True
     #: edge_lite: average-pool the depth branch's input by this factor (1 = off)
     depth_pool: int = 1
+    #: edge_lite: refine the fused stride-4 output to the input's resolution (FineLateFusion)
+    fine_head: bool = False
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -52,6 +54,8 @@ class ModelSpec:
             raise ValueError(f"depth_channels: {self.arch} needs a depth input (>= 1 channel)")
         if self.depth_pool != 1 and self.arch != "edge_lite":
             raise ValueError(f"depth_pool: only edge_lite's depth branch can be pooled, not {self.arch}'s")
+        if self.fine_head and self.arch != "edge_lite":
+            raise ValueError(f"fine_head: only edge_lite has a stride-4 output to refine, not {self.arch}")
         if self.arch == "rgb_ha" and self.depth_channels != 2:
             raise ValueError(f"depth_channels: rgb_ha reads the 2-channel HA encoding, got {self.depth_channels}")
         if self.arch == "rgb_hha" and self.depth_channels != 3:
@@ -87,6 +91,9 @@ def build(spec: ModelSpec) -> nn.Module:
         return BranchNet(rgb_branch(spec), spec.num_classes, "rgb")
     if spec.arch == "rgbd_early":
         return BranchNet(SegNetFeatures(3 + spec.depth_channels, spec.width_mult), spec.num_classes, "rgbd")
+    if spec.fine_head:
+        return FineLateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes,
+                              stride2_channels=Lite0Encoder.STRIDE2_CHANNELS)
     return LateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes)
 
 
@@ -116,7 +123,7 @@ def count_parameters(model: nn.Module) -> int:
 
 
 __all__ = ["ARCHS", "LATE_FUSION", "DEFAULT_DEPTH_CHANNELS", "ModelSpec", "BranchNet", "LateFusion",
-           "ScaledInput", "build", "build_single", "fuse", "count_parameters"]
+           "FineLateFusion", "ScaledInput", "build", "build_single", "fuse", "count_parameters"]
 
 
 def input_normalisation(arch: str) -> dict:

@@ -50,6 +50,7 @@ class Lite0Encoder(nn.Module):
     """Returns features at strides 4, 8, 16, 32 (24, 40, 112, 320 channels)."""
 
     SKIP_CHANNELS = (24, 40, 112, 320)
+    STRIDE2_CHANNELS = LITE0_STAGES[0][4]
 
     def __init__(self, in_channels: int = 3) -> None:
         super().__init__()
@@ -67,13 +68,20 @@ class Lite0Encoder(nn.Module):
         self._blocks = nn.ModuleList(blocks)
 
     def forward(self, x):
+        return self.forward_taps(x)[1]
+
+    def forward_taps(self, x):
+        """(the first block's output: 16 channels at stride 2, the four skip features)."""
         x = F.relu6(self._bn0(self._conv_stem(x)))
         feats = []
+        stride2 = None
         for i, block in enumerate(self._blocks):
             x = block(x)
+            if i == 0:
+                stride2 = x
             if i in self.taps:
                 feats.append(x)
-        return feats
+        return stride2, feats
 
     def load_imagenet(self, path: str | None = None) -> list[str]:
         """Load the offline ImageNet weights; returns the checkpoint keys that were not used.
@@ -145,6 +153,14 @@ class Lite0Features(nn.Module):
             # ceil_mode: odd sizes keep their last row/column instead of dropping it
             x = F.avg_pool2d(x, self.pool, ceil_mode=True)
         return self.decoder(self.encoder(x))
+
+    def forward_fine(self, x):
+        """(the encoder's stride-2 features, the decoder's stride-4 features), for a head that
+        refines above stride 4 (unpooled branches only)."""
+        if self.pool > 1:
+            raise ValueError("forward_fine: a pooled branch has no stride-2 features")
+        stride2, feats = self.encoder.forward_taps(x)
+        return stride2, self.decoder(feats)
 
     def encoder_parameters(self):
         return self.encoder.parameters()

@@ -79,6 +79,63 @@ class LateFusion(nn.Module):
         return {"depth": depth, "rgb_encoder": enc, "rest": [p for p in self.parameters() if id(p) not in taken]}
 
 
+def _dw_block(cin: int, cout: int) -> nn.Sequential:
+    """Depthwise 3x3 + pointwise + BN + ReLU: the cheapest 3x3 context at high resolution."""
+    return nn.Sequential(nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
+                         nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class FineRefinement(nn.Module):
+    """Stride 4 -> 2 -> 1: brings fused features back to the input's resolution with the RGB
+    encoder's stride-2 features and the image itself as skips, and returns a correction to
+    the stride-4 classifier's upsampled logits.
+
+    Why: at 256x212 most twig pixels and the crown's gaps are under a 4x4 block, and
+    `arborseg ceiling` puts the best total accuracy of any stride-4 output at 0.83 (6 classes)
+    on the sim test set. The last conv starts at zero, so a model that gains the head
+    predicts exactly what it did before and fine-tuning starts from its accuracy.
+    """
+
+    def __init__(self, fused_channels: int, stride2_channels: int, num_classes: int,
+                 width2: int = 24, width1: int = 16) -> None:
+        super().__init__()
+        self.project = nn.Sequential(nn.Conv2d(fused_channels, width2, 1, bias=False), nn.BatchNorm2d(width2))
+        self.lateral2 = nn.Sequential(nn.Conv2d(stride2_channels, width2, 1, bias=False), nn.BatchNorm2d(width2))
+        self.mix2 = _dw_block(width2, width1)
+        self.image = nn.Sequential(nn.Conv2d(3, width1, 3, padding=1, bias=False), nn.BatchNorm2d(width1))
+        self.mix1 = _dw_block(width1, width1)
+        self.out = nn.Conv2d(width1, num_classes, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, fused: torch.Tensor, stride2: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
+        x = F.relu(_upsample_to(self.project(fused), stride2) + self.lateral2(stride2))
+        x = self.mix2(x)
+        x = F.relu(_upsample_to(x, rgb) + self.image(rgb))
+        return self.out(self.mix1(x))
+
+
+class FineLateFusion(LateFusion):
+    """LateFusion + FineRefinement: the same fusion and classifier at stride 4 (so a LateFusion
+    checkpoint loads into it), plus the full-resolution correction. The RGB branch must offer
+    ``forward_fine`` (Lite0Features)."""
+
+    def __init__(self, rgb_branch: nn.Module, depth_branch: nn.Module, num_classes: int,
+                 fusion_channels: int = 64, stride2_channels: int = 16) -> None:
+        super().__init__(rgb_branch, depth_branch, num_classes, fusion_channels)
+        if not hasattr(rgb_branch, "forward_fine"):
+            raise ValueError(f"fine head: the RGB branch ({type(rgb_branch).__name__}) has no stride-2 features")
+        self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
+        if depth is None:
+            raise ValueError("late fusion needs a depth input")
+        stride2, fr = self.rgb_branch.forward_fine(rgb)
+        fd = _upsample_to(self.depth_branch(depth), fr)
+        fused = self.fusion(torch.cat([fr, fd], dim=1))
+        return _upsample_to(self.classifier(fused), rgb) + self.refine(fused, stride2, rgb)
+
+
 class ScaledInput(nn.Module):
     """Runs ``model`` at ``scale`` x the input size and returns logits at the input size.
 
