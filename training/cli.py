@@ -59,6 +59,15 @@ def register_train(sub) -> None:
 
 
 def _train(args) -> int:
+    import logging
+
+    # the trainer's notes (resuming a phase, tensors that model.init_from did not cover) on stderr
+    log = logging.getLogger("arborseg.train")
+    if not log.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("arborseg train: %(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
     if args.config == "experiment":
         return _experiment(args)
     from . import config as config_mod
