@@ -68,6 +68,7 @@ def _train(args) -> int:
         handler.setFormatter(logging.Formatter("arborseg train: %(message)s"))
         log.addHandler(handler)
         log.setLevel(logging.INFO)
+        log.propagate = False  # a library that configures the root logger would print it twice
     if args.config == "experiment":
         return _experiment(args)
     from . import config as config_mod
