@@ -274,3 +274,30 @@ def test_int8_bundle_is_smaller_agrees_with_fp32_and_evaluates_in_onnxruntime(ru
     bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "y", "--precision", "int8", "--max-int8-drop",
                    "-1", timeout=300)  # no quantization can gain accuracy beyond 100 %: the guard must fire
     assert bad.returncode == 2 and "int8: quantization costs" in bad.stderr
+
+
+def test_int8_export_keeps_the_fine_head_float32(runs, tmp_path):
+    """The fine head's full-resolution convs stay float32 (their QDQ pairs cost more than they
+    save); the encoders are INT8 as in the plain model."""
+    import onnx
+
+    bundle = tmp_path / "fine-int8"
+    p = arborseg("export", runs["edge_lite_fine"], "--out", bundle, "--precision", "int8", "--max-int8-drop", "1",
+                 timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    g = onnx.load(str(bundle / "model.onnx")).graph
+    producer = {o: n for n in g.node for o in n.output}
+
+    def quantized(conv):  # a QDQ conv reads its weight through a DequantizeLinear
+        w = producer.get(conv.input[1])
+        return w is not None and w.op_type == "DequantizeLinear"
+
+    convs = [n for n in g.node if n.op_type == "Conv"]
+    head = [n for n in convs if "/refine/" in n.name]
+    assert len(head) == 8 and not any(quantized(n) for n in head)  # project, lateral, 2 x (dw, pw), image, out
+    rest = [n for n in convs if "/refine/" not in n.name]
+    assert rest and all(quantized(n) for n in rest)
+    assert producer["logits"].op_type == "Add"
+    meta = json.loads((bundle / "model.json").read_text())
+    assert meta["quantization"]["float32_nodes"] >= len(head) + 2
+    assert meta["quantization"]["parity_fp32_onnx"]["label_agreement"] >= 0.999

@@ -247,6 +247,25 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
     return bundle
 
 
+def full_resolution_head_nodes(onnx_path: Path) -> list[str]:
+    """Nodes that stay float32 in the INT8 graph: the fine head (module ``refine``), the logits'
+    upsampling and the Add that joins them. At full resolution its tensors have 6-24 channels,
+    where the QuantizeLinear / DequantizeLinear pairs cost more than int8 convs save (measured on
+    the session-5 model: 26.0 ms all INT8 vs 22.9 ms with these float32, one thread)."""
+    import onnx
+
+    graph = onnx.load(str(onnx_path)).graph
+    if not any("/refine/" in n.name for n in graph.node):
+        return []
+    producer = {o: n for n in graph.node for o in n.output}
+    out = [n.name for n in graph.node if "/refine/" in n.name]
+    last = producer.get("logits")
+    if last is not None and last.op_type == "Add":
+        out.append(last.name)
+        out += [producer[i].name for i in last.input if i in producer and producer[i].op_type == "Resize"]
+    return out
+
+
 def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, names: list[str],
              bench_repeat: int) -> dict:
     """Static INT8 (QDQ, per-channel weights) calibrated on training frames; accuracy vs fp32 on test frames."""
@@ -265,8 +284,9 @@ def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, 
 
     pre = int8_path.with_name("model.pre.onnx")
     quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
+    keep_float = full_resolution_head_nodes(pre)
     quantize_static(str(pre), str(int8_path), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, nodes_to_exclude=keep_float)
     pre.unlink(missing_ok=True)
     s32, s8 = ort_session(fp32_path), ort_session(int8_path)
     acc, preds = {}, {}
@@ -283,6 +303,7 @@ def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, 
     same = sum(int((a == b).sum()) for a, b in zip(preds["fp32"], preds["int8"]))
     total = sum(a.size for a in preds["fp32"])
     out = {"file": int8_path.name, "calibration_frames": len(calibration), "calibration_split": "train",
+           "float32_nodes": len(keep_float),
            "compared_on": f"{len(frames)} test frames", "pixel_accuracy": acc,
            "accuracy_delta": (acc["int8"] - acc["fp32"]) if n else None,
            "label_agreement_with_fp32": same / total if total else None}
