@@ -1,10 +1,12 @@
 """The bundled default model (models/default) on the bundled recording (data/demo), through the real graph.
 
-Floor: 0.75 total accuracy on tree pixels (trunk, branch, twig, leaf; the paper's measure). Why that number:
-the shipped INT8 model reached 0.777 on the held-out test instances (six unseen trees, clean depth;
-docs/results.md); data/demo is sassafras instance 0, a tree whose other viewpoints were in the training set,
-so it should not score below the held-out figure by much, and 0.75 is well above what a model that only
-knows leaves would get here (checked below as well).
+Floor: 0.80 total accuracy on tree pixels (trunk, branch, twig, leaf; the paper's measure). Why that number:
+the shipped INT8 model (session 5, with the fine head) reached 0.825 on the held-out test instances (six
+unseen trees, clean depth; docs/results.md) and 0.872 here; data/demo is sassafras instance 0, a tree whose
+other viewpoints were in the training set, replayed with Kinect v2 noise, so it should not score below the
+held-out figure by much. 0.80 is 2.5 points under that figure and well above what a model that only knows
+leaves would get (checked below). The same floor applies to the held-out evaluation written in model.json,
+which the model before the fine head (0.777 held out, 0.814 here) would fail.
 """
 import json
 
@@ -16,7 +18,7 @@ from edge.recording import RecordingReader
 from conftest import ROOT, arborseg
 
 BUNDLE = ROOT / "models" / "default"
-FLOOR = 0.75
+FLOOR = 0.80
 
 
 @pytest.mark.skipif(not (BUNDLE / "model.onnx").exists(), reason="models/default is not in this checkout")

@@ -168,6 +168,9 @@ def run(args) -> dict:
             camera_fps=args.fps,
             # the headline figures are now the whole graph's: capture -> published over zenoh
             median_ms=zen["e2e_p50_ms"], p99_ms=zen["e2e_p99_ms"], fps=zen["fps"],
+            note="median_ms/p99_ms/fps: the whole graph's, capture -> published over zenoh; replay_recorder: "
+            "the same of replay->recorder alone; runner_overhead_*: per frame, source->3 pass-through "
+            "stages->sink, time outside stage code",
             frames_published=zen["frames"], drops=g["drops"],
             # where the capture -> published time of the median and of the slowest 1 % went
             latency_anatomy=zen.get("latency_anatomy"),
