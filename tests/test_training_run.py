@@ -284,6 +284,10 @@ def test_init_from_seeds_the_fused_model_and_names_what_does_not_fit(toy, tmp_pa
     other = models.build(models.ModelSpec("rgb_hha", 6, 3, width_mult=0.125, pretrained=False))
     with pytest.raises(ValueError, match="tensors this model lacks .*another architecture"):
         init_from_file(other, rd / "model.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match=r"model\.init_from: .*junk\.pt is not a readable torch file"):
+        init_from_file(four, junk)
     with pytest.raises(ValueError, match=r"model\.init_from: .*nope\.pt is not a file"):
         make(cfg_dict(toy, tmp_path, "x", model={"arch": "edge_lite", "init_from": str(tmp_path / "nope.pt")}))
     with pytest.raises(ValueError, match=r"model\.fine_head: only edge_lite"):

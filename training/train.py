@@ -425,7 +425,10 @@ def init_from_file(model: torch.nn.Module, path: Path) -> list[str]:
     dict) into ``model``; returns the model's keys the file lacks, which keep their fresh
     values. A key the model does not have, or a shape that differs, is an error that names it:
     the file is then of another architecture."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a truncated or foreign file: torch raises pickle/zip errors of many kinds
+        raise ValueError(f"model.init_from: {path} is not a readable torch file ({type(exc).__name__}: {exc})") from None
     if isinstance(state, dict) and isinstance(state.get("model"), dict):
         state = state["model"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
