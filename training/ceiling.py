@@ -19,7 +19,7 @@ import numpy as np
 from edge.classes import SIX
 from edge.recording.codec import read_png
 
-from .metrics import VOID, confusion, merge_to_four, summarize
+from .metrics import FOUR_NAMES, VOID, confusion, merge_to_four, summarize
 
 
 def oracle_labels(gt: np.ndarray, stride: int, num_classes: int) -> np.ndarray:
@@ -61,7 +61,7 @@ def report(cms: dict[int, np.ndarray], names: list[str] = SIX.names) -> dict:
     out = {}
     for s, cm in sorted(cms.items()):
         six = summarize(cm, list(names))
-        four = summarize(merge_to_four(cm), ["ground", "sky", "wood", "leaf"])
+        four = summarize(merge_to_four(cm), FOUR_NAMES)
         out[str(s)] = {"six": six, "four": four}
     return out
 
@@ -100,16 +100,10 @@ def label_images(refs, readers, every: int = 1, progress: bool = False):
 
 
 def run(root: str, strides: list[int], split_name: str = "test", every: int = 1, progress: bool = False) -> dict:
-    from .data import SplitConfig, index_frames, split
+    from .data import SplitConfig, index_frames, select_split
 
     refs, readers = index_frames(root)
-    if split_name == "all":
-        chosen = refs
-    elif split_name in ("test", "train"):
-        train, test = split(refs, SplitConfig())
-        chosen = test if split_name == "test" else train
-    else:
-        raise ValueError(f"--split: expected test, train or all, got {split_name!r}")
+    chosen = select_split(refs, split_name, SplitConfig())
     if not chosen:
         raise ValueError(f"{root}: the {split_name} split holds no labelled frames")
     cms = ceiling(label_images(chosen, readers, every, progress), strides)

@@ -134,6 +134,16 @@ def split(refs: list[FrameRef], cfg: SplitConfig) -> tuple[list[FrameRef], list[
     return [r for tr in train_sets for r in tr], test
 
 
+def select_split(refs: list[FrameRef], which: str, cfg: SplitConfig) -> list[FrameRef]:
+    """The frames of split ``which``: test, train (``cfg``'s split) or all."""
+    if which not in ("test", "train", "all"):
+        raise ValueError(f"--split: expected test, train or all, got {which!r}")
+    if which == "all":
+        return refs
+    tr, te = split(refs, cfg)
+    return te if which == "test" else tr
+
+
 def _natural(name: str):
     """Instance order: numbers numerically (2 before 10), other names alphabetically."""
     return (0, int(name), "") if name.isdigit() else (1, 0, name)

@@ -9,7 +9,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from . import config as config_mod
-from .data import SampleConfig, index_frames, split
+from .data import SampleConfig, index_frames, select_split
 from .dataset import SegDataset
 from .depth_encoding import depth_encoder, depth_noise
 from .metrics import Evaluator
@@ -55,13 +55,7 @@ def evaluate(run_dir: str | Path, data: str | None = None, which: str = "test", 
         def predict(rgb, depth):
             return model(rgb, depth).argmax(1).numpy()
     refs, readers = index_frames(data or cfg.data.root)
-    if which not in ("test", "train", "all"):
-        raise ValueError(f"--split: expected test, train or all, got {which!r}")
-    if which == "all":
-        chosen = refs
-    else:
-        tr, te = split(refs, cfg.split)
-        chosen = te if which == "test" else tr
+    chosen = select_split(refs, which, cfg.split)
     if limit:
         chosen = chosen[:limit]
     if not chosen:

@@ -64,12 +64,15 @@ class LateFusion(nn.Module):
                                     nn.BatchNorm2d(fusion_channels), nn.ReLU(inplace=True))
         self.classifier = nn.Conv2d(fusion_channels, num_classes, 1)
 
-    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
+    def fused(self, rgb_features: torch.Tensor, depth: torch.Tensor | None) -> torch.Tensor:
+        """The fusion conv's output: RGB features concatenated with the depth branch's at their size."""
         if depth is None:
             raise ValueError("late fusion needs a depth input")
-        fr = self.rgb_branch(rgb)
-        fd = _upsample_to(self.depth_branch(depth), fr)
-        return _upsample_to(self.classifier(self.fusion(torch.cat([fr, fd], dim=1))), rgb)
+        fd = _upsample_to(self.depth_branch(depth), rgb_features)
+        return self.fusion(torch.cat([rgb_features, fd], dim=1))
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
+        return _upsample_to(self.classifier(self.fused(self.rgb_branch(rgb), depth)), rgb)
 
     def lr_groups(self) -> dict[str, list]:
         """The asynchronous schedule's three groups: depth branch, RGB encoder, the rest."""
@@ -128,11 +131,8 @@ class FineLateFusion(LateFusion):
         self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
-        if depth is None:
-            raise ValueError("late fusion needs a depth input")
         stride2, fr = self.rgb_branch.forward_fine(rgb)
-        fd = _upsample_to(self.depth_branch(depth), fr)
-        fused = self.fusion(torch.cat([fr, fd], dim=1))
+        fused = self.fused(fr, depth)
         return _upsample_to(self.classifier(fused), rgb) + self.refine(fused, stride2, rgb)
 
 
