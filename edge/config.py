@@ -251,8 +251,10 @@ def instantiate(cfg: PipelineConfig):
 
     g = cfg.graph
     src_name, src = make(g.source)
-    # A source with its own reconnect logic (oakd) is not wrapped twice under 'auto'.
-    auto = getattr(src, "live", False) and not getattr(src, "reconnects_itself", False)
+    # A source with its own reconnect logic (oakd) is not wrapped twice under 'auto', nor is a
+    # replay paced like a camera: its faults are errors in a file, not a device to reopen.
+    auto = (getattr(src, "live", False) and not getattr(src, "reconnects_itself", False)
+            and not getattr(src, "replay", False))
     if g.reopen == "always" or (g.reopen == "auto" and auto):
         src = ReopeningSource(src, ReopenPolicy(stall_s=g.stall_s, max_reopens=g.max_reopens))
     return Graph(

@@ -243,7 +243,10 @@ def check_serial(url: str) -> Check | None:
 
 # -- model bundle ----------------------------------------------------------------------------
 def check_bundle(path: str) -> Check:
+    """The bundle loads, its graph matches model.json, and its self-test probe passes on this CPU."""
+    from . import cpu
     from .infer.bundle import BundleError, check_onnx_io, load_bundle
+    from .infer.selftest import MIN_AGREEMENT, run_probe
 
     try:
         b = load_bundle(path)
@@ -251,14 +254,31 @@ def check_bundle(path: str) -> Check:
 
         sess, providers = create_session(b.onnx_path, None, 1)
         check_onnx_io(b, sess)
+        probe = run_probe(b, sess)
     except BundleError as exc:
         return Check(FAIL, "bundle", str(exc),
                      "install a model bundle (deploy/install.sh --model DIR, or `arborseg export`) and point infer.bundle at it")
     except ImportError as exc:
         return Check(FAIL, "bundle", f"{path}: cannot check without onnxruntime ({exc})", "pip install onnxruntime")
     depth = f" + {b.depth_encoding} depth" if b.depth else ""
-    return Check(OK, "bundle", f"{b.path}: {b.model_id} ({b.architecture}), {b.width}x{b.height} RGB{depth}, "
-                               f"{len(b.classes.names)} classes, runs on {providers[0]}")
+    what = (f"{b.path}: {b.model_id} ({b.architecture}), {b.width}x{b.height} RGB{depth}, "
+            f"{len(b.classes.names)} classes, runs on {providers[0]}")
+    if probe is None:
+        return Check(WARN, "bundle", f"{what}; no self-test probe, so its numerics on this CPU are unchecked",
+                     "arborseg requantize BUNDLE --out DIR writes one (probe.npz)")
+    test = f"self-test: {100 * probe.agreement:.2f} % of the probe's labels match the reference"
+    if probe.ok:
+        return Check(OK, "bundle", f"{what}; {test}")
+    return Check(WARN, "bundle", f"{what}; {test} (< {100 * MIN_AGREEMENT:.0f} %) on this CPU ({cpu.describe()}): "
+                                 "the infer stage will run the graph unfused, about twice the CPU time",
+                 "re-export the bundle with weights within +-64: arborseg requantize BUNDLE --out DIR")
+
+
+def check_cpu() -> Check:
+    """The instruction set that decides onnxruntime's INT8 kernels."""
+    from . import cpu
+
+    return Check(OK, "cpu", cpu.describe())
 
 
 # -- zenoh -----------------------------------------------------------------------------------
@@ -374,6 +394,7 @@ def run_checks(config: str | None, overrides: list[str], zenoh: list[str] | None
     checks, raw = check_config(config, overrides)
     kinds = set(config_kinds(raw).values())
     checks += check_libraries(kinds)
+    checks.append(check_cpu())
     mav_urls = list(mavlink or [])
     if not mav_urls:
         for name, table in tables_of_kind(raw, "mavlink"):

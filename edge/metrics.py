@@ -174,6 +174,8 @@ class GraphMetrics:
                 "elapsed_s": el,
                 "fps": self.frames_out / el if el > 0 else None,
                 "drops": sum(e["drops"] for e in edges.values()),
+                # why: each is a 'latest' edge that let a newer frame replace an older one
+                "drops_by_edge": {n: e["drops"] for n, e in edges.items() if e["drops"]},
                 "latency_p50_ms": percentile_ms(self.e2e_ns, 50),
                 "latency_p99_ms": percentile_ms(self.e2e_ns, 99),
                 "stages": stages,
@@ -231,9 +233,19 @@ def format_table(summary: dict) -> str:
         lines.append(f"accuracy vs ground truth (tree pixels, excluding ground and sky): {q['tree_accuracy']:.3f}")
     lines.append(
         f"total: {summary['frames']} frames in {summary['elapsed_s']:.2f} s = {f(summary['fps'], '{:.1f}')} fps, "
-        f"capture->chain end p50 {f(summary['latency_p50_ms'])} ms p99 {f(summary['latency_p99_ms'])} ms, drops {summary['drops']}"
+        f"capture->chain end p50 {f(summary['latency_p50_ms'])} ms p99 {f(summary['latency_p99_ms'])} ms, "
+        f"drops {format_drops(summary)}"
     )
     return "\n".join(lines)
+
+
+def format_drops(summary: dict) -> str:
+    """'0', or the count and where: '41 (newest frame won at synthetic->cleanup 38, infer->zenoh 3)'."""
+    by_edge = summary.get("drops_by_edge") or {}
+    if not summary["drops"] or not by_edge:
+        return str(summary["drops"])
+    where = ", ".join(f"{n} {k}" for n, k in sorted(by_edge.items(), key=lambda kv: -kv[1]))
+    return f"{summary['drops']} (newest frame won at {where})"
 
 
 def format_anatomy(sink: str, an: dict) -> str:

@@ -22,7 +22,7 @@ from typing import Callable
 from .frame import Frame
 from .mailbox import EOS, Mailbox
 from .metrics import GraphMetrics, latency_parts
-from .stage import Sink, Source, Stage, StageContext
+from .stage import Sink, Source, Stage, StageContext, input_policy, run_in_background
 
 log = logging.getLogger("arborseg.runner")
 
@@ -223,12 +223,22 @@ class GraphRunner:
                 self._fail(name, exc)
 
     # -- threaded --------------------------------------------------------------------
+    def _sink_mailbox(self, name: str, sink: Sink, policy: str, capacity: int) -> Mailbox:
+        """A sink's own mailbox. Behind a live source (policy 'auto' resolved to 'latest') each sink
+        gets the input policy it declares, so a slow sink never holds the chain and a lossless one
+        queues on its own; a fast replay stays lossless everywhere, and an explicit graph.policy
+        applies to every edge."""
+        declared = input_policy(sink)
+        if self.opt.policy == "auto" and policy == "latest" and declared is not None:
+            return Mailbox(f"->{name}", declared.capacity, declared.policy)
+        return Mailbox(f"->{name}", capacity, policy)
+
     def _run_threaded(self, on_tick, tick_s) -> None:
         g = self.graph
         policy = self.policy
         cap = self.opt.queue_size
         chain_in: list[Mailbox] = [Mailbox(f"{g.source[0]}->{n}", cap, policy) for n, _ in g.stages]
-        sink_in: list[Mailbox] = [Mailbox(f"->{n}", cap, policy) for n, _ in g.sinks]
+        sink_in: list[Mailbox] = [self._sink_mailbox(n, sink, policy, cap) for n, sink in g.sinks]
         for mb in chain_in + sink_in:
             self.metrics.edges[mb.name] = mb
         # rename chain edges for readable stats: a->b
@@ -293,6 +303,8 @@ class GraphRunner:
         def sink_loop(j: int) -> None:
             name, sink = g.sinks[j]
             inbox = sink_in[j]
+            if getattr(sink, "background", False) and not run_in_background():
+                log.debug("sink '%s': could not lower its thread's priority", name)
             try:
                 while True:
                     item = inbox.get(stop=self._abort)

@@ -8,10 +8,53 @@ beyond that (a fallback taken, a send error) goes through ``ctx.count``.
 from __future__ import annotations
 
 import logging
+import os
+import threading
 from dataclasses import dataclass, field
 from typing import Callable, Protocol, runtime_checkable
 
 from .frame import Frame
+
+POLICIES = ("latest", "block")
+
+
+@dataclass(frozen=True)
+class InputPolicy:
+    """How a sink's own mailbox behaves: ``latest`` keeps the newest ``capacity`` frames and drops
+    (counts) the oldest, so the sink never holds the chain; ``block`` is lossless and makes the
+    chain wait only once ``capacity`` frames are queued."""
+
+    policy: str
+    capacity: int
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICIES:
+            raise ValueError(f"input policy must be one of {POLICIES}, got {self.policy!r}")
+        if self.capacity < 1:
+            raise ValueError(f"input capacity must be >= 1, got {self.capacity}")
+
+
+#: a sink that wants only the newest frame (publishers, hint senders)
+NEWEST = InputPolicy("latest", 1)
+
+#: how much lower a background thread runs (nice increment): it takes spare CPU, not the chain's
+BACKGROUND_NICE = 10
+
+
+def input_policy(sink) -> InputPolicy | None:
+    """The input policy a sink declares (attribute ``input``), or None for the graph's default."""
+    return getattr(sink, "input", None)
+
+
+def run_in_background() -> bool:
+    """Lower the calling thread's scheduling priority (Linux: nice is per thread). False where the
+    system does not allow it; the thread then runs at normal priority."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICE))
+        return True
+    except (AttributeError, OSError):
+        return False
 
 
 @dataclass
@@ -25,7 +68,8 @@ class StageContext:
 
 @runtime_checkable
 class Source(Protocol):
-    #: live sources (cameras) feed their edge with the 'latest' policy; replay with 'block'
+    #: a source that delivers at capture pace (a camera, a realtime replay) feeds the chain with the
+    #: 'latest' policy: the newest frame wins and the drops are counted; a fast replay with 'block'
     live: bool
 
     def open(self, ctx: StageContext) -> None: ...
@@ -48,6 +92,9 @@ class Stage(Protocol):
 
 @runtime_checkable
 class Sink(Protocol):
+    """A sink may declare ``input`` (an InputPolicy) for its own mailbox, and ``background = True``
+    to run its thread at a lower priority (work that may trail the chain, such as writing files)."""
+
     def open(self, ctx: StageContext) -> None: ...
 
     def consume(self, frame: Frame) -> None: ...

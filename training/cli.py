@@ -146,7 +146,8 @@ def _experiment(args) -> int:
 
 def register_eval(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a trained run: accuracy, IoU, boundary F1, thin recall, species")
-    p.add_argument("run", help="run directory (holds model.pt and config.toml)")
+    p.add_argument("run", help="run directory (holds model.pt and config.toml), or a model bundle (model.onnx + "
+                               "model.json) to score through the edge graph on --data")
     p.add_argument("--data", help="evaluate on this dataset instead of the run's own")
     p.add_argument("--split", default="test", help="test (default), train or all")
     p.add_argument("--noise", help="depth noise for the evaluation (default: the run's data.eval_noise)")
@@ -160,9 +161,38 @@ def register_eval(sub) -> None:
     p.set_defaults(func=_eval)
 
 
+def _is_bundle(path: str) -> bool:
+    p = Path(path)
+    return (p / "model.json").is_file() and (p / "model.onnx").is_file() and not (p / "config.toml").is_file()
+
+
+def _eval_bundle(args) -> int:
+    from .evaluate import evaluate_bundle, markdown, write
+
+    if not args.data:
+        return _fail(f"{args.run} is a model bundle: say which labelled recordings to score it on with --data DIR")
+    if args.noise not in (None, "none", "kinect"):
+        return _fail(f"--noise: a bundle is scored with 'none' (clean depth) or 'kinect' (Kinect v2 noise), "
+                     f"got {args.noise!r}")
+    from edge.infer.bundle import BundleError
+
+    try:
+        rep = evaluate_bundle(args.run, args.data, noise=args.noise == "kinect", limit=args.limit,
+                              progress=not args.json)
+    except (ValueError, BundleError) as exc:
+        return _fail(str(exc))
+    rep.update({"run": Path(args.run).name, "split": "all", "model": str(Path(args.run) / "model.onnx")})
+    if args.out:
+        write(rep, Path(args.out))
+    print(json.dumps(rep) if args.json else markdown(rep))
+    return 0
+
+
 def _eval(args) -> int:
     from .evaluate import evaluate, markdown, write
 
+    if _is_bundle(args.run):
+        return _eval_bundle(args)
     if args.bundle and args.onnx:
         return _fail("--bundle evaluates DIR/model.onnx; give --bundle or --onnx, not both")
     onnx = str(Path(args.bundle) / "model.onnx") if args.bundle else args.onnx
@@ -278,4 +308,30 @@ def _export(args) -> int:
     if b["parity"]["label_agreement"] < need:
         return _fail(f"parity: torch and onnxruntime labels agree on only {b['parity']['label_agreement']:.4%} "
                      f"(needs {need:.1%})")
+    return 0
+
+
+def register_requantize(sub) -> None:
+    p = sub.add_parser("requantize", help="make a QDQ INT8 bundle exact on every CPU (weights within +-64) and "
+                                          "give it a self-test probe",
+                       description="Copy an INT8 bundle with every int8 conv weight requantized to [-64, 64] (no "
+                                   "calibration data needed: activations keep their scales) and write probe.npz, "
+                                   "the self-test the infer stage runs at open() (training/quantize.py).")
+    p.add_argument("bundle", help="the INT8 bundle (model.onnx + model.json)")
+    p.add_argument("--out", required=True, help="where the new bundle goes (may be the same folder)")
+    p.add_argument("--probe", default="data/demo", help="recording the probe frame comes from (default data/demo)")
+    p.add_argument("--probe-frame", type=int, default=0, help="index of the probe frame (default 0)")
+    p.set_defaults(func=_requantize)
+
+
+def _requantize(args) -> int:
+    from edge.infer.bundle import BundleError
+
+    from .quantize import requantize_bundle
+
+    try:
+        report = requantize_bundle(args.bundle, args.out, args.probe, args.probe_frame)
+    except (ValueError, OSError, BundleError) as exc:
+        return _fail(str(exc))
+    print(json.dumps(report, indent=1))
     return 0

@@ -106,3 +106,64 @@ def markdown(rep: dict) -> str:
 
 def write(rep: dict, path: Path) -> None:
     path.write_text(json.dumps(rep, indent=1))
+
+
+def recordings_under(data: str | Path) -> list[Path]:
+    """A recording (a folder with meta.json), or the recordings one level below a folder."""
+    root = Path(data)
+    if (root / "meta.json").is_file():
+        return [root]
+    found = sorted(p.parent for p in root.glob("*/meta.json"))
+    if not found:
+        raise ValueError(f"--data: {root}: neither a recording nor a folder of recordings (no meta.json)")
+    return found
+
+
+def evaluate_bundle(bundle: str | Path, data: str | Path, noise: bool = False, limit: int = 0,
+                    threads: int = 1, progress: bool = False) -> dict:
+    """Metrics of a model bundle on labelled recordings, through the edge graph as it runs on the robot:
+    the synthetic replay source (Kinect v2 noise if ``noise``), cleanup, hha and infer with onnxruntime's
+    default settings (self-test included). Per-species totals under ``groups``."""
+    from tqdm import tqdm
+
+    from edge.config import instantiate, load_config
+    from edge.infer.bundle import load_bundle
+    from edge.runner import Graph, GraphOptions, GraphRunner
+
+    b = load_bundle(bundle)
+    names = list(b.classes.names)
+    ev = Evaluator(names)
+
+    class Collect:
+        def open(self, ctx):
+            pass
+
+        def consume(self, frame):
+            if frame.gt_labels is not None:
+                ev.add(np.asarray(frame.gt_labels), np.asarray(frame.labels), group)
+                bar.update(1)
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+    recs = recordings_under(data)
+    bar = tqdm(total=None, desc="eval", unit="frame", disable=not progress)
+    for rec in recs:
+        meta = json.loads((rec / "meta.json").read_text())
+        group = str(meta.get("species", rec.name))
+        cfg = load_config(None, ['graph.sinks=["null"]', 'graph.mode="sequential"', f'synthetic.path="{rec}"',
+                                 'synthetic.rate="fast"', "synthetic.loop=false", f"synthetic.noise={str(noise).lower()}",
+                                 f'hha.bundle="{b.path}"', f'infer.bundle="{b.path}"', f"infer.threads={threads}"])
+        shipped = instantiate(cfg)
+        g = Graph(source=shipped.source, stages=shipped.stages, sinks=[("collect", Collect())])
+        GraphRunner(g, GraphOptions(mode="sequential", max_frames=limit or None)).run()
+    bar.close()
+    if not ev.images:
+        raise ValueError(f"--data: {data}: no frame with ground-truth labels")
+    rep = ev.report()
+    rep.update({"bundle": str(b.path), "data": str(data), "recordings": len(recs), "noise": "kinect" if noise else "none",
+                "pipeline": "edge graph: synthetic replay -> cleanup -> hha -> infer (onnxruntime defaults)"})
+    return rep

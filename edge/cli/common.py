@@ -7,7 +7,7 @@ import sys
 from contextlib import contextmanager
 
 from ..config import ConfigError, instantiate, load_config
-from ..metrics import GraphMetrics, format_table
+from ..metrics import GraphMetrics, format_drops, format_table
 
 
 def add_config_args(p) -> None:
@@ -67,7 +67,7 @@ class StatusLine:
         acc = f"  acc {q['tree_accuracy']:.3f}" if "tree_accuracy" in q else ""
         leaf = q.get("class_fractions", {}).get("leaf")
         leaf = f"  leaf {100 * leaf:.0f}%" if leaf is not None else ""
-        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {s['drops']}  latency p50 {lat} ms{acc}{leaf}")
+        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {format_drops(s)}  latency p50 {lat} ms{acc}{leaf}")
         sys.stderr.flush()
         self.shown = True
 

@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..atomic import atomic_write
+
 
 def register(sub) -> None:
     p = sub.add_parser("hha", help="encode depth PNGs as HHA / HA images (single frame or batch)",
@@ -119,9 +121,7 @@ def _write(path: Path, img) -> None:
         import numpy as np
 
         img = np.concatenate([img, np.zeros(img.shape[:2] + (1,), img.dtype)], axis=2)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(encode_png(img))
-    os.replace(tmp, path)
+    atomic_write(path, encode_png(img))
 
 
 def convert_one(job: dict) -> str:

@@ -66,10 +66,13 @@ class KinectNoiseConfig:
 
 def axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray | float = 0.0, theta_cap_deg: float = 85.0) -> np.ndarray:
     """sigma_z in metres for depth ``z_m`` and incidence angle ``theta_rad`` (Fankhauser 2015, indoor)."""
-    z = np.asarray(z_m, dtype=np.float64)
-    th = np.minimum(np.abs(np.asarray(theta_rad, dtype=np.float64)), math.radians(theta_cap_deg))
-    mm = 1.5 - 0.5 * z + 0.3 * z * z + 0.1 * np.power(np.maximum(z, 0.0), 1.5) * th * th / (math.pi / 2 - th) ** 2
-    return mm * 1e-3
+    # float32 in, float32 out (the replay's hot path); anything else in float64
+    dt = np.float32 if np.asarray(z_m).dtype == np.float32 else np.float64
+    z = np.asarray(z_m, dtype=dt)
+    th = np.minimum(np.abs(np.asarray(theta_rad, dtype=dt)), dt(math.radians(theta_cap_deg)))
+    zp = np.maximum(z, dt(0.0))
+    mm = dt(1.5) - dt(0.5) * z + dt(0.3) * z * z + dt(0.1) * zp * np.sqrt(zp) * th * th / (dt(math.pi / 2) - th) ** 2
+    return mm * dt(1e-3)
 
 
 def lateral_sigma_px(z_m: np.ndarray, fx: float, sigma_mm: float = 1.6) -> np.ndarray:
@@ -78,22 +81,27 @@ def lateral_sigma_px(z_m: np.ndarray, fx: float, sigma_mm: float = 1.6) -> np.nd
 
 
 def incidence_cos(depth_m: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """cos(theta) between viewing ray and surface normal, from depth gradients (NaN where unknown)."""
+    """cos(theta) between viewing ray and surface normal, from depth gradients (NaN where unknown).
+
+    The normal is the cross product of the back-projected points' derivatives along the image rows
+    and columns; cos(theta) = |n . p| / (|n| |p|), p the point itself (the ray's direction). Float32:
+    the noise it steers is a few millimetres.
+    """
     h, w = depth_m.shape
-    z = depth_m.astype(np.float64)
-    u = (np.arange(w) - intrinsics.cx) / intrinsics.fx
-    v = (np.arange(h) - intrinsics.cy) / intrinsics.fy
-    x = z * u[None, :]
-    y = z * v[:, None]
-    pts = np.stack([x, y, z], axis=-1)
-    du = np.gradient(pts, axis=1)
-    dv = np.gradient(pts, axis=0)
-    n = np.cross(du, dv)
-    nn = np.linalg.norm(n, axis=-1)
-    ray = pts / np.maximum(np.linalg.norm(pts, axis=-1, keepdims=True), 1e-12)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        c = np.abs(np.einsum("...i,...i->...", n, ray)) / nn
-    return np.where(np.isfinite(c), np.clip(c, 0.0, 1.0), np.nan)
+    z = np.asarray(depth_m, dtype=np.float32)
+    u = ((np.arange(w, dtype=np.float32) - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx))[None, :]
+    v = ((np.arange(h, dtype=np.float32) - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy))[:, None]
+    x, y = z * u, z * v
+    xu, yu, zu = (np.gradient(c, axis=1) for c in (x, y, z))
+    xv, yv, zv = (np.gradient(c, axis=0) for c in (x, y, z))
+    nx = yu * zv - zu * yv
+    ny = zu * xv - xu * zv
+    nz = xu * yv - yu * xv
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        dot = np.abs(nx * x + ny * y + nz * z)
+        norm = np.sqrt((nx * nx + ny * ny + nz * nz) * (x * x + y * y + z * z))
+        c = dot / np.maximum(norm, np.float32(1e-30))
+    return np.where(np.isfinite(c) & (norm > 0), np.clip(c, 0.0, 1.0), np.nan).astype(np.float32)
 
 
 def _edge_masks(z: np.ndarray, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -118,18 +126,19 @@ def _ir_shadow(z: np.ndarray, fx: float, baseline_m: float, jump_rel: float) -> 
     """Pixels of the background hidden from the emitter by a closer surface to their left.
 
     Disparity between emitter and sensor is baseline * fx * (1/z_near - 1/z_far) pixels: the
-    shadow behind a near twig is wider than behind a distant trunk.
+    shadow behind a near twig is wider than behind a distant trunk. Worked in inverse depth
+    (a hole or the sky is 0: infinitely far).
     """
     h, w = z.shape
-    zz = np.where(np.isfinite(z), z, np.inf)
+    with np.errstate(divide="ignore"):
+        inv = np.where(np.isfinite(z) & (z > 0), 1.0 / z, 0.0).astype(np.float32)
+    bfx = np.float32(baseline_m * fx)
+    farther = inv * np.float32(1 + jump_rel)  # a pixel is behind the occluder if occ_inv > this
     shadow = np.zeros(z.shape, bool)
     max_px = int(math.ceil(baseline_m * fx / 0.5)) + 1  # widest shadow: an occluder at 0.5 m
     for k in range(1, min(max_px, w)):
-        occ = np.full(z.shape, np.inf)
-        occ[:, k:] = zz[:, :-k]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            width = baseline_m * fx * (1.0 / occ - 1.0 / zz)
-            shadow |= (zz > occ * (1 + jump_rel)) & (width >= k)
+        occ = inv[:, :-k]
+        shadow[:, k:] |= (occ > farther[:, k:]) & (bfx * (occ - inv[:, k:]) >= k)
     return shadow & np.isfinite(z)
 
 
@@ -163,13 +172,14 @@ def kinect_noise(
         cos_theta = incidence_cos(z, intrinsics)
     theta = None
     if cos_theta is not None:
-        theta = np.arccos(np.clip(np.nan_to_num(np.asarray(cos_theta, np.float64), nan=1.0), 0.0, 1.0))
+        theta = np.arccos(np.clip(np.nan_to_num(np.asarray(cos_theta, np.float32), nan=1.0), 0.0, 1.0))
 
     out = z.copy()
     src = z
     if cfg.lateral and cfg.lateral_sigma_mm > 0:
-        sig = lateral_sigma_px(np.where(np.isfinite(z), z, 1.0), intrinsics.fx, cfg.lateral_sigma_mm)
-        vv, uu = np.mgrid[0:h, 0:w]
+        sig = (cfg.lateral_sigma_mm * 1e-3 * intrinsics.fx) / np.where(np.isfinite(z) & (z > 1e-6), z, np.float32(1.0))
+        uu = np.arange(w, dtype=np.float32)[None, :]
+        vv = np.arange(h, dtype=np.float32)[:, None]
         su = np.clip(np.rint(uu + g_lat[0] * sig), 0, w - 1).astype(np.intp)
         sv = np.clip(np.rint(vv + g_lat[1] * sig), 0, h - 1).astype(np.intp)
         out = z[sv, su]

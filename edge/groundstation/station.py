@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..atomic import atomic_write
 from ..zenoh import render, schema
 from ..zenoh.session import SessionSettings, open_session
 from ..classes import TABLES, SIX
@@ -169,9 +170,7 @@ class GroundStation:
         if self.save_dir is None:
             return
         path = self.save_dir / sub / name
-        tmp = path.with_suffix(".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)  # a reader never sees half a file
+        atomic_write(path, data)  # a reader never sees half a file
         self.saved += 1
 
     # -- views ----------------------------------------------------------------------------

@@ -12,7 +12,13 @@ log = logging.getLogger("arborseg.infer")
 PREFERRED = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
 
-def create_session(onnx_path: Path, providers: list[str] | None = None, threads: int = 2, spin: bool = False):
+#: graph optimisation levels by name: "all" fuses QDQ pairs into int8 kernels; "basic" and
+#: "disabled" run the graph as written (numerically faithful on every CPU, slower)
+OPTIMIZATION = {"all": "ORT_ENABLE_ALL", "basic": "ORT_ENABLE_BASIC", "disabled": "ORT_DISABLE_ALL"}
+
+
+def create_session(onnx_path: Path, providers: list[str] | None = None, threads: int = 2, spin: bool = False,
+                   optimization: str = "all"):
     """Returns (session, providers actually in use). Raises BundleError on a corrupt model.
 
     ``spin``: let idle intra-op threads busy-wait for the next call. Off by default: on the
@@ -31,7 +37,7 @@ def create_session(onnx_path: Path, providers: list[str] | None = None, threads:
     opts.intra_op_num_threads = max(1, int(threads))
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, OPTIMIZATION[optimization])
     opts.log_severity_level = 3
     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     try:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
+from ..atomic import atomic_write
 from ..classes import SIX, ClassTable
 from ..frame import Frame, Intrinsics
 from .codec import RecordingError, depth_to_png16, encode_png
@@ -30,16 +31,6 @@ DIRS = ("rgb", "depth", "labels", "pred")
 
 def frame_name(seq: int) -> str:
     return f"{seq:06d}.png"
-
-
-def _atomic_write(path: Path, data: bytes, fsync: bool) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        if fsync:
-            f.flush()
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def make_meta(intrinsics: Intrinsics, depth_scale: float, classes: ClassTable, producer: dict | None,
@@ -101,7 +92,7 @@ class RecordingWriter:
             self.meta = old
         else:
             self.meta = make_meta(intrinsics, self.depth_scale, classes, producer, source_id, extra_meta)
-            _atomic_write(meta_path, (json.dumps(self.meta, indent=2) + "\n").encode(), fsync=True)
+            atomic_write(meta_path, (json.dumps(self.meta, indent=2) + "\n").encode(), fsync=True)
         if mode == "append":
             _cut_torn_tail(index)
         # Files are numbered by position in the recording, not by the frame's seq: a source
@@ -124,14 +115,14 @@ class RecordingWriter:
             "rgb": f"rgb/{name}",
             "depth": f"depth/{name}",
         }
-        _atomic_write(self.path / entry["rgb"], encode_png(frame.rgb, self.png_level), self.fsync)
-        _atomic_write(self.path / entry["depth"], encode_png(depth_to_png16(frame.depth, self.depth_scale), self.png_level), self.fsync)
+        atomic_write(self.path / entry["rgb"], encode_png(frame.rgb, self.png_level), self.fsync)
+        atomic_write(self.path / entry["depth"], encode_png(depth_to_png16(frame.depth, self.depth_scale), self.png_level), self.fsync)
         if frame.gt_labels is not None:
             entry["labels"] = f"labels/{name}"
-            _atomic_write(self.path / entry["labels"], encode_png(frame.gt_labels, self.png_level), self.fsync)
+            atomic_write(self.path / entry["labels"], encode_png(frame.gt_labels, self.png_level), self.fsync)
         if pred is not None:
             entry["pred"] = f"pred/{name}"
-            _atomic_write(self.path / entry["pred"], encode_png(np.asarray(pred, np.uint8), self.png_level), self.fsync)
+            atomic_write(self.path / entry["pred"], encode_png(np.asarray(pred, np.uint8), self.png_level), self.fsync)
         if frame.gravity is not None:
             entry["gravity"] = [float(x) for x in frame.gravity]
         if frame.camera_height is not None:

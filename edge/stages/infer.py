@@ -15,10 +15,12 @@ import numpy as np
 from ..classes import TABLES
 from ..frame import Frame
 from ..infer.bundle import BundleError, check_onnx_io, load_bundle
+from ..infer.selftest import MIN_AGREEMENT, PROBE_FILE, check_output, run_probe
 from ..infer.tensors import labels_from_logits, to_frame_size, to_input
 from ..stage import StageContext
 
 TREE_FIRST = 2  # ids >= 2 are tree parts in both class tables (ground 0, sky 1)
+SELF_TEST_CHOICES = ("fallback", "refuse", "off")
 
 
 @dataclass
@@ -35,10 +37,15 @@ class InferConfig:
     confidence: bool = False
     #: the class table the rest of the pipeline expects
     classes: str = "tree6"
+    #: the bundle's probe disagrees with its reference on this CPU: fallback = run the graph unfused
+    #: (faithful, slower) and say so; refuse = do not start; off = do not run the probe
+    self_test: str = "fallback"
 
     def validate(self) -> None:
-        if self.threads < 1:
-            raise ValueError(f"threads: must be >= 1, got {self.threads}")
+        if not 1 <= self.threads <= 256:
+            raise ValueError(f"threads: expected 1..256, got {self.threads}")
+        if self.self_test not in SELF_TEST_CHOICES:
+            raise ValueError(f"self_test: expected one of {', '.join(SELF_TEST_CHOICES)}, got {self.self_test!r}")
         if self.classes not in TABLES:
             raise ValueError(f"classes: expected one of {', '.join(TABLES)}, got {self.classes!r}")
 
@@ -50,6 +57,8 @@ class InferenceStage:
     def __init__(self, config: InferConfig) -> None:
         self.cfg = config
         self.session = None
+        #: the probe's result on this CPU (None: not run)
+        self.self_test = None
 
     @staticmethod
     def check_pipeline(spec, pipeline) -> None:
@@ -92,17 +101,53 @@ class InferenceStage:
             ctx.log.warning("%s not available; running on %s", wanted[0], self.providers[0])
         self.names = self.bundle.classes.names
         self._warm_up()
+        if self.cfg.self_test != "off":
+            self._self_test()
 
     def _warm_up(self) -> None:
         """One run on zeros before the first frame: onnxruntime allocates its buffers and
         picks kernels on the first run (several times a normal run), which would otherwise
-        land on the first camera frame as a latency spike."""
+        land on the first camera frame as a latency spike. Its output is checked against the
+        bundle's promises (class count, size, finite values)."""
         b = self.bundle
         inputs = [b.rgb] + ([b.depth] if b.depth is not None else [])
         feeds = {i.name: np.zeros([1, i.channels, b.height, b.width], np.float32) for i in inputs}
-        self.session.run([b.output_name], feeds)
+        check_output(b, self.session.run([b.output_name], feeds)[0])
 
-    def process(self, frame: Frame) -> Frame:
+    def _self_test(self) -> None:
+        """Run the bundle's probe on this CPU; a session that labels it differently from the
+        bundle's reference is replaced by the unfused one, or refused."""
+        from .. import cpu
+        from ..infer.session import create_session
+
+        b = self.bundle
+        result = run_probe(b, self.session)
+        if result is None:
+            self.ctx.count("self_test_missing", 1)
+            self.ctx.log.warning("%s: the bundle carries no self-test probe (%s); its numerics on this CPU are "
+                                 "unchecked", b.path, PROBE_FILE)
+            return
+        self.self_test = result
+        if result.ok:
+            return
+        what = (f"{b.onnx_path}: self-test failed on this CPU ({cpu.describe()}): {100 * result.agreement:.1f} % of "
+                f"the probe's pixels match the bundle's reference, {100 * MIN_AGREEMENT:.0f} % needed")
+        remedy = ("re-export the bundle with weights within +-64 (arborseg requantize BUNDLE --out DIR), "
+                  f"or set {self.ctx.name}.self_test=\"fallback\" to run the graph unfused")
+        if self.cfg.self_test == "refuse":
+            raise BundleError(f"{what}; {remedy}")
+        self.session, self.providers = create_session(b.onnx_path, self.cfg.providers or None, self.cfg.threads,
+                                                      self.cfg.spin, optimization="basic")
+        unfused = run_probe(b, self.session)
+        if not unfused.ok:
+            raise BundleError(f"{what}; unfused it still matches only {100 * unfused.agreement:.1f} %: the bundle "
+                              "or this onnxruntime is broken")
+        self.self_test = unfused
+        self.ctx.count("self_test_fallback", 1)
+        self.ctx.log.warning("%s; running the graph unfused instead (numerically faithful, about twice the CPU "
+                             "time); %s", what, remedy)
+
+    def process(self, frame: Frame) -> Frame | None:
         b = self.bundle
         feeds = {b.rgb.name: to_input(frame.rgb, b.width, b.height, b.rgb.mean, b.rgb.std, scale=b.rgb.scale)}
         if b.depth is not None:
@@ -120,6 +165,11 @@ class InferenceStage:
         if b.output_kind == "labels":
             labels, conf = out[0].astype(np.uint8), None
         else:
+            if not np.isfinite(out).all():
+                # no labels from this frame: the sinks keep the last good one until it is too old,
+                # so the hints stop instead of reporting "clear"
+                self.ctx.count("nonfinite_output", 1)
+                return None
             labels, conf = labels_from_logits(out, self.cfg.confidence)
         h, w = frame.shape
         labels = to_frame_size(labels, w, h)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..frame import Frame
-from ..stage import StageContext
+from ..stage import NEWEST, StageContext
 
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
@@ -130,6 +130,8 @@ class MavlinkConfig:
 class MavlinkSink:
     ROLE = "sink"
     Config = MavlinkConfig
+    #: a hint from the newest frame only: an older one would be stale by the time it is sent
+    input = NEWEST
 
     def __init__(self, config: MavlinkConfig) -> None:
         self.cfg = config

@@ -5,16 +5,16 @@ and with ground truth beside the prediction when the frame carries it.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..atomic import atomic_write
 from ..classes import TABLES
 from ..frame import Frame
-from ..stage import StageContext
+from ..stage import NEWEST, StageContext
 from ..zenoh.render import overlay
 
 
@@ -57,6 +57,9 @@ def overlay_panel(frame: Frame, table, alpha: float) -> np.ndarray | None:
 class OverlaySink:
     ROLE = "sink"
     Config = OverlayConfig
+    input = NEWEST
+    #: image files may trail the chain; they take spare CPU, not the network's
+    background = True
 
     def __init__(self, config: OverlayConfig) -> None:
         self.cfg = config
@@ -83,9 +86,7 @@ class OverlaySink:
         if not ok:
             raise RuntimeError(f"encoding an overlay of shape {panel.shape} failed")
         path = self.dir / f"{frame.seq:06d}{ext}"
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_bytes(buf.tobytes())
-        os.replace(tmp, path)
+        atomic_write(path, buf.tobytes())
         self.ctx.count("images", 1)
         self._written.append(path)
         if self.cfg.keep and len(self._written) > self.cfg.keep:

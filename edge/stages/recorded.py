@@ -47,11 +47,14 @@ class RecordedSource:
 
     ROLE = "source"
     Config = RecordedConfig
-    live = False
+    #: a replay's faults are errors to report, not a device to reopen
+    replay = True
 
     def __init__(self, config: RecordedConfig) -> None:
         self.cfg = config
         self.reader = None
+        # paced by the recorded timestamps, a replay is a camera: newest frame wins downstream
+        self.live = config.rate == "realtime"
 
     def open(self, ctx: StageContext) -> None:
         self.ctx = ctx
@@ -59,6 +62,8 @@ class RecordedSource:
         if len(self.reader) == 0 and not self.reader.bad:
             raise ValueError(f"{self.cfg.path}: the recording holds no frames")
         self._i = 0
+        #: the recording's index of the frame read last
+        self.index = -1
         self._seq = 0
         self._bad_seen = len(self.reader.bad)
         self._t0_rec: int | None = None
@@ -78,6 +83,7 @@ class RecordedSource:
                 self._t0_rec = None
             i = self._i
             self._i += 1
+            self.index = i
             try:
                 rec = r.load(i)
             except Exception as exc:

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 from ..frame import Frame
 from ..recording import RecordingWriter
-from ..stage import StageContext
+from ..stage import InputPolicy, StageContext
 
 
 @dataclass
@@ -22,8 +22,13 @@ class RecorderConfig:
     fsync: bool = False
     #: PNG compression level 0-9
     png_level: int = 1
+    #: frames the recorder may fall behind a live source before the chain waits for it (lossless;
+    #: 120 = 4 s at 30 Hz, about 110 MB at 256x212)
+    queue_frames: int = 120
 
     def validate(self) -> None:
+        if not 1 <= self.queue_frames <= 10000:
+            raise ValueError(f"queue_frames: expected 1..10000, got {self.queue_frames}")
         if self.mode not in ("new", "append"):
             raise ValueError(f"mode: expected 'new' or 'append', got {self.mode!r}")
         if not 0 <= self.png_level <= 9:
@@ -33,9 +38,13 @@ class RecorderConfig:
 class RecorderSink:
     ROLE = "sink"
     Config = RecorderConfig
+    #: PNG encoding and writes run beside the chain, on spare CPU
+    background = True
 
     def __init__(self, config: RecorderConfig) -> None:
         self.cfg = config
+        # lossless, behind a queue of its own: a live chain never waits for a disk hiccup
+        self.input = InputPolicy("block", config.queue_frames)
         self.writer: RecordingWriter | None = None
 
     def open(self, ctx: StageContext) -> None:

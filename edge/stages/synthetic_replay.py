@@ -12,10 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..depth.kinect_noise import KinectNoiseConfig, kinect_noise
+from ..depth.kinect_noise import KinectNoiseConfig, incidence_cos, kinect_noise
 from ..frame import Frame
 from ..stage import StageContext
 from .recorded import RecordedConfig, RecordedSource
+
+
+#: memory for the per-frame incidence angles (64 MB: 300 frames at 256x212, 75 at 512x424)
+COS_CACHE_BYTES = 64 * 2**20
 
 
 @dataclass
@@ -51,10 +55,11 @@ class SyntheticConfig:
 class SyntheticReplaySource:
     ROLE = "source"
     Config = SyntheticConfig
-    live = False
+    replay = True
 
     def __init__(self, config: SyntheticConfig) -> None:
         self.cfg = config
+        self.live = config.rate == "realtime"
         self.inner = RecordedSource(RecordedConfig(path=config.path, format="arborseg", rate=config.rate,
                                                    speed=config.speed, loop=config.loop, skip_bad=config.skip_bad))
         self.noise_cfg = config.noise_config()
@@ -62,6 +67,9 @@ class SyntheticReplaySource:
     def open(self, ctx: StageContext) -> None:
         self.inner.open(ctx)
         self.ctx = ctx
+        # the incidence angles depend on the clean depth alone: once per recorded frame, not per loop
+        self._cos: dict[int, np.ndarray] = {}
+        self._cos_bytes = 0
         if "species" not in self.inner.reader.meta:
             ctx.log.warning("%s: not a sim recording (no 'species' in meta.json); replaying it anyway", self.cfg.path)
 
@@ -74,10 +82,23 @@ class SyntheticReplaySource:
         if not self.cfg.noise:
             return f
         rng = np.random.default_rng([self.cfg.noise_seed, f.seq])
-        noisy = kinect_noise(f.depth, f.intrinsics, rng, config=self.noise_cfg)
+        noisy = kinect_noise(f.depth, f.intrinsics, rng, config=self.noise_cfg, cos_theta=self._incidence(f))
         return Frame.create(seq=f.seq, source_id=f.source_id, intrinsics=f.intrinsics, rgb=f.rgb, depth=noisy,
                             t_capture_ns=f.t_capture_ns, t_wall_ns=f.t_wall_ns, gravity=f.gravity,
                             camera_height=f.camera_height, pose=f.pose, gt_labels=f.gt_labels)
 
+    def _incidence(self, f: Frame) -> np.ndarray | None:
+        if not (self.noise_cfg.axial or self.noise_cfg.grazing):
+            return None
+        i = self.inner.index
+        cos = self._cos.get(i)
+        if cos is None:
+            cos = incidence_cos(f.depth, f.intrinsics)
+            if self._cos_bytes + cos.nbytes <= COS_CACHE_BYTES:
+                self._cos[i] = cos
+                self._cos_bytes += cos.nbytes
+        return cos
+
     def close(self) -> None:
         self.inner.close()
+        self._cos = {}

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..classes import TABLES
 from ..frame import Frame
-from ..stage import StageContext
+from ..stage import NEWEST, StageContext
 from . import render, schema
 from .session import SessionSettings, open_session
 from .stats import StatsWindow
@@ -83,6 +83,8 @@ class _Latest:
 class ZenohPublisherSink:
     ROLE = "sink"
     Config = ZenohConfig
+    #: a ground station wants the newest frame, not a backlog
+    input = NEWEST
 
     def __init__(self, config: ZenohConfig) -> None:
         self.cfg = config
