@@ -44,6 +44,9 @@ class GraphConfig:
     #: auto = latest for live sources, block (lossless) for replay
     policy: str = "auto"
     queue_size: int = 4
+    #: threads: a thread per chain stage (pipelined); one: the chain in one thread, fed the newest
+    #: frame whenever it is free (a live graph whose network takes most of a frame period)
+    chain: str = "threads"
     drain_timeout_s: float = 10.0
     #: reopen a source that stalls or fails: auto (live sources only) | always | never
     reopen: str = "auto"
@@ -198,6 +201,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         raise ConfigError(f"graph.mode: expected 'threaded' or 'sequential', got {graph.mode!r}")
     if graph.policy not in ("auto", "latest", "block"):
         raise ConfigError(f"graph.policy: expected 'auto', 'latest' or 'block', got {graph.policy!r}")
+    if graph.chain not in ("threads", "one"):
+        raise ConfigError(f"graph.chain: expected 'threads' or 'one', got {graph.chain!r}")
     if graph.reopen not in ("auto", "always", "never"):
         raise ConfigError(f"graph.reopen: expected 'auto', 'always' or 'never', got {graph.reopen!r}")
     if graph.stall_s <= 0:

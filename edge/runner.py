@@ -27,6 +27,7 @@ from .stage import Sink, Source, Stage, StageContext, input_policy, run_in_backg
 log = logging.getLogger("arborseg.runner")
 
 ABORT_GRACE_S = 5.0
+CHAIN_MODES = ("threads", "one")
 
 
 class GraphError(RuntimeError):
@@ -44,9 +45,19 @@ class GraphOptions:
     mode: str = "threaded"  # threaded | sequential
     policy: str = "auto"  # auto (latest for live sources, block for replay) | latest | block
     queue_size: int = 4
+    #: threads: a thread per chain stage (pipelined); one: the whole chain in one thread (no frame
+    #: waits between stages, and no stage works on a frame a later one would drop)
+    chain: str = "threads"
     max_frames: int | None = None
     duration_s: float | None = None
     drain_timeout_s: float = 10.0
+
+    @classmethod
+    def from_config(cls, graph, max_frames: int | None = None, duration_s: float | None = None) -> "GraphOptions":
+        """The runner's options from a validated [graph] table (edge.config.GraphConfig)."""
+        return cls(mode=graph.mode, policy=graph.policy, queue_size=graph.queue_size, chain=graph.chain,
+                   max_frames=max_frames,
+                   duration_s=duration_s, drain_timeout_s=graph.drain_timeout_s)
 
 
 @dataclass
@@ -64,6 +75,8 @@ class GraphRunner:
             raise ValueError(f"graph.mode: expected 'threaded' or 'sequential', got {self.opt.mode!r}")
         if self.opt.policy not in ("auto", "latest", "block"):
             raise ValueError(f"graph.policy: expected 'auto', 'latest' or 'block', got {self.opt.policy!r}")
+        if self.opt.chain not in CHAIN_MODES:
+            raise ValueError(f"graph.chain: expected one of {', '.join(CHAIN_MODES)}, got {self.opt.chain!r}")
         self.metrics = GraphMetrics()
         self._stop_source = threading.Event()  # graceful: stop reading, drain the rest
         self._abort = threading.Event()  # hard: everyone leaves now
@@ -233,18 +246,22 @@ class GraphRunner:
             return Mailbox(f"->{name}", declared.capacity, declared.policy)
         return Mailbox(f"->{name}", capacity, policy)
 
+    def _segments(self) -> list[list[int]]:
+        """The chain's stages grouped by thread: one thread each ('threads'), or all in one ('one')."""
+        n = len(self.graph.stages)
+        if not n:
+            return []
+        return [list(range(n))] if self.opt.chain == "one" else [[i] for i in range(n)]
+
     def _run_threaded(self, on_tick, tick_s) -> None:
         g = self.graph
         policy = self.policy
         cap = self.opt.queue_size
-        chain_in: list[Mailbox] = [Mailbox(f"{g.source[0]}->{n}", cap, policy) for n, _ in g.stages]
-        sink_in: list[Mailbox] = [self._sink_mailbox(n, sink, policy, cap) for n, sink in g.sinks]
-        for mb in chain_in + sink_in:
-            self.metrics.edges[mb.name] = mb
-        # rename chain edges for readable stats: a->b
+        segments = self._segments()
         names = [g.source[0]] + [n for n, _ in g.stages]
-        for i, mb in enumerate(chain_in):
-            mb.name = f"{names[i]}->{names[i + 1]}"
+        # the mailbox in front of each segment: a->b, b the segment's first stage
+        chain_in: list[Mailbox] = [Mailbox(f"{names[seg[0]]}->{names[seg[0] + 1]}", cap, policy) for seg in segments]
+        sink_in: list[Mailbox] = [self._sink_mailbox(n, sink, policy, cap) for n, sink in g.sinks]
         last = names[-1]
         for mb, (n, _) in zip(sink_in, g.sinks):
             mb.name = f"{last}->{n}"
@@ -283,18 +300,22 @@ class GraphRunner:
                 else:
                     fan_out(EOS)
 
-        def stage_loop(i: int) -> None:
-            name, stage = g.stages[i]
-            inbox = chain_in[i]
-            forward = (lambda item: emit([chain_in[i + 1]], item)) if i + 1 < len(chain_in) else fan_out
+        def stage_loop(k: int) -> None:
+            inbox = chain_in[k]
+            forward = (lambda item: emit([chain_in[k + 1]], item)) if k + 1 < len(chain_in) else fan_out
+            name = g.stages[segments[k][0]][0]
             try:
                 while True:
                     item = inbox.get(stop=self._abort)
                     if item is EOS:
                         break
-                    out = self._process(name, stage, item)
-                    if out is not None:
-                        forward(out)
+                    for i in segments[k]:
+                        name, stage = g.stages[i]
+                        item = self._process(name, stage, item)
+                        if item is None:
+                            break
+                    if item is not None:
+                        forward(item)
             except BaseException as exc:  # noqa: BLE001
                 self._fail(name, exc)
             finally:
@@ -320,7 +341,8 @@ class GraphRunner:
                     self._fail(name, exc)
 
         threads = [threading.Thread(target=source_loop, name=f"src:{g.source[0]}", daemon=True)]
-        threads += [threading.Thread(target=stage_loop, args=(i,), name=f"stage:{n}", daemon=True) for i, (n, _) in enumerate(g.stages)]
+        threads += [threading.Thread(target=stage_loop, args=(k,), daemon=True,
+                                     name="stage:" + "+".join(g.stages[i][0] for i in seg)) for k, seg in enumerate(segments)]
         threads += [threading.Thread(target=sink_loop, args=(j,), name=f"sink:{n}", daemon=True) for j, (n, _) in enumerate(g.sinks)]
         for t in threads:
             t.start()

@@ -109,14 +109,26 @@ def test_config_error_exit_status(tmp_path):
 
 
 def test_bench_pipeline_json():
-    p = arborseg("bench", "pipeline", "--json", "--size", "96x80", "--frames", "40", "--unique", "2",
-                 "--host-seconds", "0.4", timeout=300)
+    """The headline is the shipped graph (synthetic replay, recorder included), not a lighter one."""
+    p = arborseg("bench", "pipeline", "--json", "--seconds", "5", "--memory-seconds", "2", "--size", "96x80",
+                 "--frames", "40", "--unique", "2", "--host-seconds", "0.4", timeout=300)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     for k in ("name", "median_ms", "p99_ms", "fps"):
         assert k in r
-    assert r["name"] == "pipeline" and r["frames"] == 40 and r["runner_overhead_threaded_median_ms"] >= 0
-    # the host's own tail, measured before the whole graph with the default bundle
+    m = r["main_graph"]
+    assert r["name"] == "pipeline" and r["graph"].startswith("shipped") and r["fps"] == m["published_fps"] > 0
+    assert r["median_ms"] == m["capture_to_publish_p50_ms"] and r["frames"] == m["frames_published"]
+    # the lossless recorder wrote every frame the chain finished; frames are dropped only at the chain's entry
+    assert m["recorded_on_disk"] == m["recorder_frames"] == m["chain_frames"] > 0
+    assert set(m["drops_by_edge"]) <= {"synthetic->cleanup"}
+    assert m["source_frames"] == m["chain_frames"] + m["drops"]
+    # an independent listener received the hints, every one by ArduPilot's rules and fresh
+    assert m["obstacle_distance_received"] > 0 and m["rule_violations"] == 0 and m["hint_age_max_ms"] <= 500
+    assert m["tree_accuracy"] > 0.8
+    assert r["memory_camera"]["graph"].startswith("lighter") and r["memory_camera"]["frames_published"] > 0
+    assert r["replay_recorder"]["frames"] == 40 and r["runner_overhead_threaded_median_ms"] >= 0
+    # the host's own tail, measured before the graphs
     for phase in ("alone", "others_busy"):
         h = r["host"][phase]
         assert h["n"] > 10 and h["tail_ratio"] == pytest.approx(h["wall_p99_ms"] / h["wall_median_ms"])

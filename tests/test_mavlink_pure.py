@@ -220,3 +220,29 @@ def test_monitor_lines_read_back_the_hints():
                     "leaf": g.leaf.tolist(), "wood": g.wood.tolist(), "free": g.free.tolist()})
     rows = art.splitlines()[1:]
     assert rows[0] == "............##.." and rows[3] == "####**..##..####"
+
+
+def test_a_clear_view_is_sent_as_max_plus_one_by_default():
+    """OBSTACLE_DISTANCE's definition: nothing within range is max_distance + 1; UINT16_MAX only where
+    the sector had no valid depth. The default config sends a view of leaves only (no wood)."""
+    from edge.frame import Frame, Intrinsics
+    from edge.mavlink.rules import check_obstacle_distance
+    from edge.stage import StageContext
+    from edge.stages.mavlink_sink import MavlinkConfig, MavlinkSink
+
+    intr = Intrinsics(fx=100.0, fy=100.0, cx=31.5, cy=23.5, width=64, height=48)
+    depth = np.full((48, 64), 3.0, np.float32)
+    depth[:, 56:] = np.nan  # the right-most sectors saw nothing
+    leaf = np.full((48, 64), 5, np.uint8)
+    counts = {}
+    sink = MavlinkSink(MavlinkConfig(sectors=8))
+    sink.ctx = StageContext("mavlink", count=lambda k, n=1: counts.__setitem__(k, counts.get(k, 0) + n))
+    f = Frame.create(seq=1, source_id="t", intrinsics=intr, rgb=np.zeros((48, 64, 3), np.uint8), depth=depth,
+                     t_capture_ns=10**9).derive(labels=leaf)
+    msg = sink.obstacle_message(f)
+    assert msg is not None and check_obstacle_distance(msg.to_dict()) == []
+    assert msg.distances[:7] == [1001] * 7 and msg.distances[7] == UMAX and set(msg.distances[8:]) == {UMAX}
+    # nothing looked at, nothing sent
+    blind = Frame.create(seq=2, source_id="t", intrinsics=intr, rgb=np.zeros((48, 64, 3), np.uint8),
+                         depth=np.full((48, 64), np.nan, np.float32), t_capture_ns=10**9).derive(labels=leaf)
+    assert sink.obstacle_message(blind) is None and counts["nothing_seen"] == 1

@@ -92,3 +92,22 @@ out = "{tmp_path / 'out'}"
     out = RecordingReader(tmp_path / "out")
     assert len(out) == 5
     np.testing.assert_array_equal(out.load(0).frame.gt_labels, RecordingReader(DEMO).load(0).frame.gt_labels)
+
+
+def test_looped_replay_repeats_its_noise_unless_told_otherwise():
+    from edge.stages.synthetic_replay import SyntheticConfig, SyntheticReplaySource
+
+    n = len(RecordingReader(DEMO))
+    s = SyntheticReplaySource(SyntheticConfig(path=str(DEMO), loop=True, noise_seed=4))
+    s.open(StageContext(name="synthetic"))
+    frames = [s.read() for _ in range(n + 2)]
+    s.close()
+    assert frames[n].seq == n  # the second pass goes on counting
+    np.testing.assert_array_equal(frames[n].depth, frames[0].depth)
+    np.testing.assert_array_equal(frames[n + 1].depth, frames[1].depth)
+    fresh = SyntheticReplaySource(SyntheticConfig(path=str(DEMO), loop=True, noise_seed=4, repeat_noise=False))
+    fresh.open(StageContext(name="synthetic"))
+    again = [fresh.read() for _ in range(n + 1)]
+    fresh.close()
+    np.testing.assert_array_equal(again[0].depth, frames[0].depth)  # the first pass is the same either way
+    assert not np.array_equal(np.nan_to_num(again[n].depth), np.nan_to_num(again[0].depth))

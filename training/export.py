@@ -234,7 +234,7 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
         "run": meta["run"],
         "opset": OPSET,
         "precision": precision,
-        "weights_storage": ("int8 (static QDQ: per-channel int8 weights, uint8 activations)" if precision == "int8"
+        "weights_storage": ("int8 (static QDQ: per-channel int8 weights within +-64, uint8 activations)" if precision == "int8"
                             else "float16 (cast to float32 at load)" if fp16_weights else "float32"),
         "model_bytes": onnx_path.stat().st_size,
     }
@@ -244,7 +244,23 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
     if quant is not None:
         bundle["int8" if precision == "fp32" else "quantization"] = quant
     (out_dir / "model.json").write_text(json.dumps(bundle, indent=1))
+    rgb, depth = probe_images_of(inputs_list[0], bundle)
+    from .quantize import write_self_test
+
+    bundle["self_test"] = write_self_test(out_dir, rgb, depth)
     return bundle
+
+
+def probe_images_of(inputs: tuple, bundle: dict):
+    """The uint8 images behind one pair of normalised input tensors (the inverse of the bundle's
+    normalisation), for the bundle's self-test probe."""
+    out = []
+    for t, spec in zip(inputs, bundle["inputs"]):
+        n = spec["normalisation"]
+        x = t[0].numpy().transpose(1, 2, 0)
+        img = (x * np.asarray(n["std"], np.float32) + np.asarray(n["mean"], np.float32)) / np.float32(n["scale"])
+        out.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+    return out[0], (out[1] if len(out) > 1 else None)
 
 
 def full_resolution_head_nodes(onnx_path: Path) -> list[str]:
@@ -288,6 +304,15 @@ def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, 
     quantize_static(str(pre), str(int8_path), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, nodes_to_exclude=keep_float)
     pre.unlink(missing_ok=True)
+    # weights within +-64, so that no CPU's kernels saturate (training/quantize.py)
+    import onnx
+
+    from .quantize import reduce_weight_range, weight_range
+
+    qmodel = onnx.load(str(int8_path))
+    before = weight_range(qmodel)
+    counts = reduce_weight_range(qmodel)
+    onnx.save(qmodel, str(int8_path))
     s32, s8 = ort_session(fp32_path), ort_session(int8_path)
     acc, preds = {}, {}
     for tag, s in (("fp32", s32), ("int8", s8)):
@@ -306,7 +331,9 @@ def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, 
            "float32_nodes": len(keep_float),
            "compared_on": f"{len(frames)} test frames", "pixel_accuracy": acc,
            "accuracy_delta": (acc["int8"] - acc["fp32"]) if n else None,
-           "label_agreement_with_fp32": same / total if total else None}
+           "label_agreement_with_fp32": same / total if total else None,
+           "weight_range": {"before": before, "after": weight_range(qmodel), "weights": counts["weights"],
+                            "biases": counts["biases"]}}
     if bench_repeat:
         feeds = {k: t.numpy() for k, t in zip(names, frames[0][0])}
         out["speed_fp32"] = bench(s32, feeds, bench_repeat)

@@ -27,6 +27,37 @@ SPIN = ("import time, numpy as np\nx = np.random.default_rng(0).random(1 << 20)\
         "while time.monotonic() < t:\n    np.sort(x)\n")
 
 
+class CpuHog:
+    """A bounded CPU hog pinned to one core: the SPIN load in its own process for ``seconds``
+    (also stopped on leaving the ``with`` block), the contention a companion computer sees when
+    another job (SLAM, a logger) shares it."""
+
+    def __init__(self, seconds: float, core: int = 0) -> None:
+        self.seconds, self.core = seconds, core
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "CpuHog":
+        core = self.core
+
+        def pin() -> None:
+            if hasattr(os, "sched_setaffinity"):
+                os.sched_setaffinity(0, {core})
+
+        self.proc = subprocess.Popen([sys.executable, "-c", SPIN.format(s=self.seconds)], preexec_fn=pin)
+        return self
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
 def add_arguments(p) -> None:
     p.add_argument("--seconds", type=float, default=8.0, help="length of each of the two phases (default 8)")
     p.add_argument("--passes", type=int, default=20, help="element-wise passes per call (default 20, ~2 ms)")

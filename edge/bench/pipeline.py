@@ -1,16 +1,26 @@
-"""`arborseg bench pipeline`: frames through the runner.
+"""`arborseg bench pipeline`: the main job, measured as `make demo` runs it.
 
-Two measurements in one process:
-1. runner overhead: frames already in memory, paced so the mailboxes stay short, through
-   three pass-through stages into a null sink; overhead per frame = capture-to-chain-end
-   time minus the time spent inside the source and the stages (i.e. mailbox hand-offs,
-   thread wake-ups, bookkeeping);
-2. replay -> recorder: a recording of analytic-scene frames replayed as fast as possible
-   into the recorder sink (PNG decode + encode + writes), threaded.
+Headline (median_ms, p99_ms, fps): **the shipped graph** (edge/default.toml, the synthetic replay
+of data/demo looped at capture pace, cleanup -> hha -> infer -> zenoh + mavlink + overlay +
+recorder) with only its outputs redirected: zenoh to a free port with a ground station
+(`arborseg subscribe`) in another process, MAVLink to an independent listener (`arborseg mavlink
+monitor`, which checks ArduPilot's rules and the age of every OBSTACLE_DISTANCE it receives),
+overlay and recorder into a temporary folder. With ``--hog-seconds`` the same graph runs again
+beside a CPU hog pinned to one core.
+
+Beside it, labelled as lighter graphs and never the headline:
+- ``memory_camera``: the same stages fed by frames already in memory (no replay decode, no Kinect
+  noise, no recorder);
+- runner overhead: frames through three pass-through stages into a null sink, time outside
+  stage code; replay -> recorder: PNG decode + encode + writes alone.
 """
 from __future__ import annotations
 
 import dataclasses
+import os
+import socket
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -64,18 +74,20 @@ class PassThrough:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--size", default="512x424", help="frame size WxH (default 512x424)")
-    p.add_argument("--frames", type=int, default=300, help="frames per runner measurement (default 300)")
-    p.add_argument("--unique", type=int, default=8, help="distinct scene frames rendered (default 8)")
-    p.add_argument("--bundle", default="models/default",
-                   help="model bundle for the whole-graph measurement (default models/default; 'none' skips it)")
-    p.add_argument("--fps", type=float, default=30.0, help="camera rate of the whole-graph measurement (default 30)")
-    p.add_argument("--seconds", type=float, default=20.0, help="length of the whole-graph measurement (default 20)")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads of the infer stage (default 1)")
+    p.add_argument("--seconds", type=float, default=20.0,
+                   help="length of the main-graph measurement (default 20)")
+    p.add_argument("--hog-seconds", type=float, default=0.0,
+                   help="then run the main graph this long beside a CPU hog pinned to core 0 (default 0: skip)")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE", dest="overrides",
-                   help="override the shipped config of the whole-graph measurement (e.g. graph.queue_size=2)")
+                   help="override the shipped config of the graph measurements (e.g. graph.queue_size=2)")
+    p.add_argument("--memory-seconds", type=float, default=10.0,
+                   help="length of the lighter in-memory-camera measurement (default 10; 0 skips it)")
+    p.add_argument("--size", default="256x212", help="frame size WxH of the lighter measurements (default 256x212)")
+    p.add_argument("--frames", type=int, default=300, help="frames per runner-overhead measurement (default 300)")
+    p.add_argument("--unique", type=int, default=8, help="distinct scene frames rendered (default 8)")
+    p.add_argument("--fps", type=float, default=30.0, help="camera rate of the in-memory camera (default 30)")
     p.add_argument("--host-seconds", type=float, default=3.0,
-                   help="before the whole graph, time the host's own tail for this long per phase "
+                   help="before the graphs, time the host's own tail for this long per phase "
                         "(`arborseg bench host`; default 3, 0 skips it)")
     p.add_argument("--baseline-onnx", metavar="FILE",
                    help="the paper's SegNet + HHA-net as ONNX (python -m training.paper_onnx FILE) to time in this run")
@@ -123,8 +135,41 @@ def run(args) -> dict:
     from ..stages.recorded import RecordedConfig, RecordedSource
     from ..stages.recorder import RecorderConfig, RecorderSink
 
+    if args.seconds <= 0:
+        raise ValueError("--seconds must be > 0")
+    result: dict = {"name": "pipeline"}
+    if args.host_seconds > 0:
+        # the graph's p99 read against the host's, measured minutes apart at most
+        result["host"] = host_tail(args.host_seconds)
+    main = main_graph(args.seconds, args.overrides)
+    result.update(
+        graph="shipped (edge/default.toml as make demo runs it): synthetic replay -> cleanup -> hha -> infer -> "
+              "zenoh + mavlink + overlay + recorder",
+        median_ms=main["capture_to_publish_p50_ms"], p99_ms=main["capture_to_publish_p99_ms"],
+        fps=main["published_fps"], frames=main["frames_published"], main_graph=main,
+        note="median_ms/p99_ms/fps: the shipped graph's capture -> published over zenoh and its publish rate; "
+             "memory_camera, runner_overhead_*, replay_recorder: lighter graphs, for comparison only",
+    )
+    if args.hog_seconds > 0:
+        result["contention"] = main_graph(args.hog_seconds, args.overrides, hog_core=0)
     w, h = parse_size(args.size)
     frames = make_frames(w, h, args.unique)
+    if args.memory_seconds > 0:
+        with tempfile.TemporaryDirectory() as tmp:
+            g = full_graph(frames, args.fps, args.memory_seconds, Path(tmp), args.overrides)
+        zen, inf = g["stages"]["zenoh"], g["stages"]["infer"]
+        result["memory_camera"] = dict(
+            graph="lighter: frames in memory paced at --fps -> cleanup -> hha -> infer -> zenoh + mavlink + overlay "
+                  "(no replay decode, no Kinect noise, no recorder)",
+            camera_fps=args.fps, median_ms=zen["e2e_p50_ms"], p99_ms=zen["e2e_p99_ms"], fps=zen["fps"],
+            frames_published=zen["frames"], drops=g["drops"], drops_by_edge=g.get("drops_by_edge", {}),
+            stage_cpu_p50_ms={n: s["cpu_p50_ms"] for n, s in g["stages"].items() if s["cpu_p50_ms"] is not None},
+            infer_p50_ms=inf["p50_ms"])
+        if args.baseline_onnx:
+            base = paper_baseline(args.baseline_onnx, (w, h))
+            result["paper_segnet_hha_ms"] = base["median_ms"]
+            result["ratio_paper_to_our_infer"] = base["median_ms"] / inf["p50_ms"]
+            result["ratio_paper_to_our_frame_period"] = base["median_ms"] * (result["fps"] or 0) / 1000.0
     ov_t = overhead(frames, args.frames, "threaded")
     ov_s = overhead(frames, args.frames, "sequential")
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,56 +182,97 @@ def run(args) -> dict:
                   sinks=[("recorder", RecorderSink(RecorderConfig(out=str(Path(tmp) / "out"))))])
         s = GraphRunner(g, GraphOptions(mode="threaded")).run()
     rec_sink = s["stages"]["recorder"]
-    src = s["stages"]["recorded"]
-    result = dict(
-        name="pipeline",
+    result.update(
         size=f"{w}x{h}",
-        frames=s["frames"],
-        median_ms=rec_sink["e2e_p50_ms"],
-        p99_ms=rec_sink["e2e_p99_ms"],
-        fps=s["fps"],
-        replay_read_p50_ms=src["p50_ms"],
-        recorder_write_p50_ms=rec_sink["p50_ms"],
+        replay_recorder={"frames": s["frames"], "median_ms": rec_sink["e2e_p50_ms"], "p99_ms": rec_sink["e2e_p99_ms"],
+                         "fps": s["fps"], "replay_read_p50_ms": s["stages"]["recorded"]["p50_ms"],
+                         "recorder_write_p50_ms": rec_sink["p50_ms"]},
         runner_overhead_threaded_median_ms=ov_t["median_ms"],
         runner_overhead_threaded_p99_ms=ov_t["p99_ms"],
         runner_overhead_per_hop_ms=ov_t["per_hop_ms"],
         runner_overhead_sequential_median_ms=ov_s["median_ms"],
-        note="median_ms/p99_ms: capture->recorder-done latency of replay->recorder (queueing included); "
-        "runner_overhead_*: per frame, source->3 pass-through stages->sink, time outside stage code",
     )
-    if args.bundle != "none" and Path(args.bundle).exists():
-        if args.host_seconds > 0:
-            # the graph's p99 read against the host's, measured minutes apart at most
-            result["host"] = host_tail(args.host_seconds)
-        with tempfile.TemporaryDirectory() as tmp:
-            g = full_graph(frames, args.bundle, args.fps, args.seconds, args.threads, Path(tmp), args.overrides)
-        zen, inf = g["stages"]["zenoh"], g["stages"]["infer"]
-        result["replay_recorder"] = {k: result[k] for k in ("median_ms", "p99_ms", "fps")}
-        result.update(
-            graph="camera -> cleanup -> hha -> infer -> zenoh + mavlink + overlay",
-            bundle=args.bundle,
-            camera_fps=args.fps,
-            # the headline figures are now the whole graph's: capture -> published over zenoh
-            median_ms=zen["e2e_p50_ms"], p99_ms=zen["e2e_p99_ms"], fps=zen["fps"],
-            note="median_ms/p99_ms/fps: the whole graph's, capture -> published over zenoh; replay_recorder: "
-            "the same of replay->recorder alone; runner_overhead_*: per frame, source->3 pass-through "
-            "stages->sink, time outside stage code",
-            frames_published=zen["frames"], drops=g["drops"],
-            # where the capture -> published time of the median and of the slowest 1 % went
-            latency_anatomy=zen.get("latency_anatomy"),
-            stage_p50_ms={n: s["p50_ms"] for n, s in g["stages"].items()},
-            stage_p99_ms={n: s["p99_ms"] for n, s in g["stages"].items()},
-            stage_cpu_p50_ms={n: s["cpu_p50_ms"] for n, s in g["stages"].items() if s["cpu_p50_ms"] is not None},
-            infer_threads=args.threads,
-            graph_options=g["graph_options"],
-            overrides=args.overrides,
-        )
-        if args.baseline_onnx:
-            base = paper_baseline(args.baseline_onnx, (w, h))
-            result["paper_segnet_hha_ms"] = base["median_ms"]
-            result["ratio_paper_to_our_infer"] = base["median_ms"] / inf["p50_ms"]
-            result["ratio_paper_to_our_frame_period"] = base["median_ms"] * (zen["fps"] or 0) / 1000.0
     return result
+
+
+def main_graph(seconds: float, overrides: list[str] | None = None, hog_core: int | None = None) -> dict:
+    """The shipped graph, as `make demo` runs it, for ``seconds``; see the module docstring.
+    ``hog_core``: keep that core busy with another process for the whole run."""
+    import contextlib
+    import json
+    import threading
+
+    from ..config import instantiate, load_config
+    from ..runner import GraphOptions, GraphRunner
+    from .host import CpuHog
+    from .mavlink import _start_monitor
+
+    port, udp = _free_port(), _free_port(socket.SOCK_DGRAM)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = load_config(None, [
+            "synthetic.loop=true", f'zenoh.listen=["tcp/127.0.0.1:{port}"]', 'zenoh.model_id="bench"',
+            f'mavlink.url="udpout:127.0.0.1:{udp}"', f'overlay.out="{tmp}/overlay"',
+            f'recorder.out="{tmp}/recording"'] + list(overrides or []))
+        mon = _start_monitor(f"udpin:127.0.0.1:{udp}", seconds + 8.0)
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(mon.stdout), daemon=True)
+        reader.start()
+        sub = _ground_station(port, seconds + 20)
+        hog = CpuHog(seconds + 5.0, hog_core) if hog_core is not None else contextlib.nullcontext()
+        try:
+            with hog:
+                runner = GraphRunner(instantiate(cfg), GraphOptions.from_config(cfg.graph, duration_s=seconds))
+                summary = runner.run()
+                hog_ran = hog.running() if hog_core is not None else None
+        finally:
+            sub.terminate()
+            try:
+                sub.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                sub.kill()
+            try:
+                mon.wait(timeout=seconds + 30)
+            except subprocess.TimeoutExpired:
+                mon.kill()
+            reader.join(timeout=10)
+        recorded = sum(1 for _ in open(Path(tmp) / "recording" / "frames.jsonl")) if (
+            Path(tmp) / "recording" / "frames.jsonl").exists() else 0
+    rx = [e for e in (json.loads(x) for x in lines if x.strip().startswith("{")) if e.get("type") == "OBSTACLE_DISTANCE"]
+    # the listener's first and last receive times bound the rate; the graph ran `seconds`
+    ages = np.asarray([e["age_ms"] for e in rx], dtype=np.float64)
+    t = np.asarray([e["t_mono_ns"] for e in rx], dtype=np.float64)
+    zen, mav, rec = summary["stages"]["zenoh"], summary["stages"]["mavlink"], summary["stages"]["recorder"]
+    el = summary["elapsed_s"]
+    return dict(
+        seconds=seconds, hog_core=hog_core, hog_ran_throughout=hog_ran,
+        published_fps=zen["frames"] / el if el else None, frames_published=zen["frames"],
+        capture_to_publish_p50_ms=zen["e2e_p50_ms"], capture_to_publish_p99_ms=zen["e2e_p99_ms"],
+        chain_frames=summary["frames"], chain_latency_p50_ms=summary["latency_p50_ms"],
+        chain_latency_p99_ms=summary["latency_p99_ms"],
+        source_frames=summary["stages"]["synthetic"]["frames"],
+        drops=summary["drops"], drops_by_edge=summary.get("drops_by_edge", {}),
+        recorder_frames=rec["frames"], recorded_on_disk=recorded,
+        obstacle_distance_received=len(rx),
+        obstacle_distance_rx_hz=(len(rx) / seconds) if rx else 0.0,
+        obstacle_distance_rx_rate_between_first_and_last_hz=((len(rx) - 1) / ((t[-1] - t[0]) / 1e9)) if len(rx) > 1 else None,
+        hint_age_p50_ms=float(np.median(ages)) if ages.size else None,
+        hint_age_p99_ms=float(np.percentile(ages, 99)) if ages.size else None,
+        hint_age_max_ms=float(ages.max()) if ages.size else None,
+        rule_violations=sum(len(e.get("violations", [])) for e in rx),
+        mavlink_counters={k: v for k, v in mav["counters"].items()},
+        tree_accuracy=summary["quality"].get("tree_accuracy"),
+        stage_cpu_p50_ms={n: s["cpu_p50_ms"] for n, s in summary["stages"].items() if s["cpu_p50_ms"] is not None},
+        stage_p50_ms={n: s["p50_ms"] for n, s in summary["stages"].items()},
+        edges=summary["edges"],
+    )
+
+
+def _ground_station(port: int, seconds: float) -> subprocess.Popen:
+    """`arborseg subscribe` in another process, standing in for a machine on the other end of the
+    radio link: at the lowest priority it takes spare CPU, not the graph's."""
+    return subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect", f"tcp/127.0.0.1:{port}",
+                             "--duration", str(seconds), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: os.nice(19))
 
 
 def host_tail(seconds: float) -> dict:
@@ -201,29 +287,14 @@ def host_tail(seconds: float) -> dict:
 
 # -- the whole graph with a model bundle --------------------------------------------------------
 def _free_port(kind=None) -> int:
-    import socket
-
     with socket.socket(socket.AF_INET, kind or socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tmp: Path,
-               overrides: list[str] | None = None) -> dict:
-    """The shipped graph (edge/default.toml: cleanup -> hha -> infer -> zenoh + mavlink +
-    overlay, its graph options included) with only the source swapped for a camera paced at
-    ``fps``, as replay swaps only the source. The recorder sink is left out (a benchmark
-    should not fill the disk).
-
-    A ground station (`arborseg subscribe`) runs in another process so the zenoh sink really
-    encodes and sends every stream; MAVLink goes to a UDP port on loopback.
-    """
-    import dataclasses
-    import os
-    import socket
-    import subprocess
-    import sys
-
+def full_graph(frames, fps: float, seconds: float, tmp: Path, overrides: list[str] | None = None) -> dict:
+    """A lighter graph for comparison: the shipped stages and sinks less the recorder, fed by frames
+    already in memory and paced at ``fps`` (no replay decode, no Kinect noise)."""
     from ..config import instantiate, load_config
     from ..runner import Graph, GraphOptions, GraphRunner
 
@@ -232,31 +303,20 @@ def full_graph(frames, bundle: str, fps: float, seconds: float, threads: int, tm
         f'zenoh.listen=["tcp/127.0.0.1:{port}"]', 'zenoh.model_id="bench"',
         f'mavlink.url="udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"',
         f'overlay.out="{tmp / "overlay"}"', 'graph.sinks=["zenoh", "mavlink", "overlay"]',
-        f'hha.bundle="{bundle}"', f'infer.bundle="{bundle}"', f"infer.threads={threads}",
     ] + list(overrides or []))
     shipped = instantiate(cfg)
     src = MemorySource(frames, int(fps * seconds), fps=fps)
     src.live = True
     g = Graph(source=("camera", src), stages=shipped.stages, sinks=shipped.sinks)
-    gc = cfg.graph
-    opts = GraphOptions(mode=gc.mode, policy=gc.policy, queue_size=gc.queue_size, drain_timeout_s=gc.drain_timeout_s)
-    # The ground station stands in for a machine on the other end of the radio link: on the
-    # 2 cores it shares here it runs at the lowest priority, taking spare CPU, not the graph's.
-    sub = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect", f"tcp/127.0.0.1:{port}",
-                            "--duration", str(seconds + 20), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           preexec_fn=lambda: os.nice(19))
+    sub = _ground_station(port, seconds + 20)
     try:
-        runner = GraphRunner(g, opts)
-        # The subscriber connects within ~0.5 s of open(); the few frames before that go unencoded
-        # (nobody listens), a negligible share of a 20 s run.
-        summary = runner.run()
+        summary = GraphRunner(g, GraphOptions.from_config(cfg.graph)).run()
     finally:
         sub.terminate()
         try:
             sub.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             sub.kill()
-    summary["graph_options"] = dict(dataclasses.asdict(opts), policy=runner.policy)  # auto resolved: live -> latest
     return summary
 
 

@@ -80,9 +80,7 @@ def run_graph(cfg, args) -> int:
     """Build, run and report a graph; the exit status of `run` and `record`."""
     from ..runner import GraphError, GraphOptions, GraphRunner
 
-    g = cfg.graph
-    opts = GraphOptions(mode=g.mode, policy=g.policy, queue_size=g.queue_size, max_frames=args.frames,
-                        duration_s=args.duration, drain_timeout_s=g.drain_timeout_s)
+    opts = GraphOptions.from_config(cfg.graph, max_frames=args.frames, duration_s=args.duration)
     try:
         runner = GraphRunner(instantiate(cfg), opts)
     except (ValueError, TypeError) as exc:

@@ -3,8 +3,8 @@
 Thin adapter: consume() only stores the newest frame (it never waits on the link), and
 two threads of its own do the talking:
 - the heartbeat thread sends HEARTBEAT at 1 Hz whether or not frames flow;
-- the sender thread, at fixed rates, takes the newest frame it has not used yet, skips
-  it if it is older than max_age_ms, computes the hint (edge.mavlink.obstacle,
+- the sender thread, at fixed rates at most, takes the newest frame it has not used yet as soon
+  as one arrives and its kind is due, skips it if it is older than max_age_ms, computes the hint (edge.mavlink.obstacle,
   edge.mavlink.leafgrid) and sends OBSTACLE_DISTANCE (+ optional DISTANCE_SENSOR),
   NAMED_VALUE_FLOAT leaf_frac / wood_frac and the TUNNEL leaf grid.
 A lost link is counted (ctx.count: send_errors, connect_errors, reconnects) and
@@ -30,6 +30,8 @@ MAV_STATE_ACTIVE = 4
 MAV_DISTANCE_SENSOR_LASER = 0
 MAV_SENSOR_ROTATION_NONE = 0
 HEARTBEAT_PERIOD_S = 1.0
+#: the sender looks at the link (and for a frame) at least this often
+SENDER_POLL_S = 0.1
 KINDS = ("OBSTACLE_DISTANCE", "NAMED_VALUE_FLOAT", "TUNNEL")
 
 
@@ -65,9 +67,10 @@ class MavlinkConfig:
     metric: str = "depth"
     min_distance_m: float = 0.3
     max_distance_m: float = 10.0
-    #: what a sector that was looked at but holds no obstacle sends: uint16_max (the issue's ArduPilot
-    #: convention, ignored by ArduPilot) or max_plus_one (common.xml's "no obstacle"; PX4 reads 65535 as no data)
-    clear_value: str = "uint16_max"
+    #: what a sector that was looked at but holds no obstacle sends: max_plus_one (common.xml's
+    #: "no obstacle") or uint16_max (which the message defines as "unknown": PX4 then treats the
+    #: sector as no data, and a view with nothing in range becomes a message that says nothing)
+    clear_value: str = "max_plus_one"
     #: when a frame has no predicted labels, use its ground truth
     use_gt_labels: bool = True
     #: also send DISTANCE_SENSOR for the forward sector
@@ -138,6 +141,9 @@ class MavlinkSink:
         self._latest: Frame | None = None
         self._latest_lock = threading.Lock()
         self._stop = threading.Event()
+        # set by consume(): the sender sends a due hint as soon as a new frame is there, instead of
+        # waiting for its next tick (up to one period of extra hint age)
+        self._new_frame = threading.Event()
         self._threads: list[threading.Thread] = []
         self.link = None
         # what went out: per message kind, hint age at send (ms) and send times (monotonic ns)
@@ -172,12 +178,14 @@ class MavlinkSink:
     def consume(self, frame: Frame) -> None:
         with self._latest_lock:
             self._latest = frame
+        self._new_frame.set()
 
     def flush(self) -> None:
         pass
 
     def close(self) -> None:
         self._stop.set()
+        self._new_frame.set()
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads = []
@@ -206,19 +214,23 @@ class MavlinkSink:
         due = dict.fromkeys(KINDS, now)
         used: dict[str, tuple[int, int] | None] = dict.fromkeys(KINDS)
         while not self._stop.is_set():
+            pending: list[float] = []
             try:
+                self._new_frame.clear()  # before reading: a frame that arrives after wakes the wait below
                 self.link.poll()
+                with self._latest_lock:
+                    frame = self._latest
+                key = None if frame is None else (frame.seq, frame.t_capture_ns)
                 now = time.monotonic()
                 for kind in KINDS:
+                    if key is None or used[kind] == key:
+                        continue
                     if now < due[kind]:
+                        pending.append(due[kind])
                         continue
-                    # keep the fixed rate, but after a stall start afresh instead of bursting
+                    # keep the fixed rate, but after a pause start afresh instead of bursting
                     due[kind] = due[kind] + period[kind] if now - due[kind] < period[kind] else now + period[kind]
-                    with self._latest_lock:
-                        frame = self._latest
-                    if frame is None or used[kind] == (frame.seq, frame.t_capture_ns):
-                        continue
-                    used[kind] = (frame.seq, frame.t_capture_ns)
+                    used[kind] = key
                     age_ms = (time.monotonic_ns() - frame.t_capture_ns) / 1e6
                     if age_ms > c.max_age_ms:
                         self.ctx.count("stale_skipped", 1)
@@ -227,7 +239,9 @@ class MavlinkSink:
             except Exception as exc:  # noqa: BLE001 - a bad frame must not kill the hints for good
                 self.ctx.count("hint_errors", 1)
                 self.ctx.log.error("mavlink: hint failed: %s: %s", type(exc).__name__, exc)
-            self._stop.wait(max(0.0, min(due.values()) - time.monotonic()))
+            # wake for a new frame, for the next kind that has one waiting, or to poll the link
+            wait = min(pending) - time.monotonic() if pending else SENDER_POLL_S
+            self._new_frame.wait(min(max(0.0, wait), SENDER_POLL_S))
 
     # -- hints -----------------------------------------------------------------------
     def _inputs(self, frame: Frame):

@@ -3,8 +3,9 @@ noise on the fly.
 
 Recordings from ``arborseg sim generate`` store clean depth; this source hands the graph what a
 Kinect v2 would have measured (edge.depth.kinect_noise) and keeps the exact labels as
-``gt_labels``, so a graph with a segmentation stage can report live accuracy. The noise of frame
-k depends only on (noise_seed, k), so a replay is the same every run, whatever the threading.
+``gt_labels``, so a graph with a segmentation stage can report live accuracy. The noise of recorded
+frame k depends only on (noise_seed, k), so a replay is the same every run, whatever the threading;
+a looped replay repeats it on every pass (``repeat_noise``) and so pays for it once.
 """
 from __future__ import annotations
 
@@ -18,8 +19,8 @@ from ..stage import StageContext
 from .recorded import RecordedConfig, RecordedSource
 
 
-#: memory for the per-frame incidence angles (64 MB: 300 frames at 256x212, 75 at 512x424)
-COS_CACHE_BYTES = 64 * 2**20
+#: memory for what is kept per recorded frame (64 MB: 300 frames at 256x212, 75 at 512x424)
+KEEP_BYTES = 64 * 2**20
 
 
 @dataclass
@@ -34,6 +35,9 @@ class SyntheticConfig:
     #: add the Kinect v2 noise model; false replays the clean depth
     noise: bool = True
     noise_seed: int = 0
+    #: every pass of a looped replay brings the same noisy frames (drawn once per recorded frame and
+    #: kept, up to 64 MB), as replaying one noisy capture would; false draws new noise on every pass
+    repeat_noise: bool = True
     axial: bool = True
     lateral: bool = True
     edges: bool = True
@@ -67,9 +71,10 @@ class SyntheticReplaySource:
     def open(self, ctx: StageContext) -> None:
         self.inner.open(ctx)
         self.ctx = ctx
-        # the incidence angles depend on the clean depth alone: once per recorded frame, not per loop
-        self._cos: dict[int, np.ndarray] = {}
-        self._cos_bytes = 0
+        # per recorded frame: its noisy depth (repeat_noise), else its incidence angles, which depend
+        # on the clean depth alone; computed once, not once per loop
+        self._kept: dict[int, np.ndarray] = {}
+        self._kept_bytes = 0
         if "species" not in self.inner.reader.meta:
             ctx.log.warning("%s: not a sim recording (no 'species' in meta.json); replaying it anyway", self.cfg.path)
 
@@ -81,24 +86,37 @@ class SyntheticReplaySource:
             self.ctx.count("frames_without_labels", 1)
         if not self.cfg.noise:
             return f
-        rng = np.random.default_rng([self.cfg.noise_seed, f.seq])
-        noisy = kinect_noise(f.depth, f.intrinsics, rng, config=self.noise_cfg, cos_theta=self._incidence(f))
+        noisy = self._noisy(f)
         return Frame.create(seq=f.seq, source_id=f.source_id, intrinsics=f.intrinsics, rgb=f.rgb, depth=noisy,
                             t_capture_ns=f.t_capture_ns, t_wall_ns=f.t_wall_ns, gravity=f.gravity,
                             camera_height=f.camera_height, pose=f.pose, gt_labels=f.gt_labels)
 
-    def _incidence(self, f: Frame) -> np.ndarray | None:
-        if not (self.noise_cfg.axial or self.noise_cfg.grazing):
-            return None
+    def _noisy(self, f: Frame) -> np.ndarray:
+        """Frame k's noise comes from (noise_seed, k): k the recorded index with repeat_noise, else
+        the emitted seq (which keeps rising across loops)."""
         i = self.inner.index
-        cos = self._cos.get(i)
-        if cos is None:
-            cos = incidence_cos(f.depth, f.intrinsics)
-            if self._cos_bytes + cos.nbytes <= COS_CACHE_BYTES:
-                self._cos[i] = cos
-                self._cos_bytes += cos.nbytes
-        return cos
+        if self.cfg.repeat_noise:
+            noisy = self._kept.get(i)
+            if noisy is None:
+                noisy = kinect_noise(f.depth, f.intrinsics, np.random.default_rng([self.cfg.noise_seed, i]),
+                                     config=self.noise_cfg)
+                noisy.setflags(write=False)
+                self._keep(i, noisy)
+            return noisy
+        cos = None
+        if self.noise_cfg.axial or self.noise_cfg.grazing:
+            cos = self._kept.get(i)
+            if cos is None:
+                cos = incidence_cos(f.depth, f.intrinsics)
+                self._keep(i, cos)
+        return kinect_noise(f.depth, f.intrinsics, np.random.default_rng([self.cfg.noise_seed, f.seq]),
+                            config=self.noise_cfg, cos_theta=cos)
+
+    def _keep(self, i: int, arr: np.ndarray) -> None:
+        if self._kept_bytes + arr.nbytes <= KEEP_BYTES:
+            self._kept[i] = arr
+            self._kept_bytes += arr.nbytes
 
     def close(self) -> None:
         self.inner.close()
-        self._cos = {}
+        self._kept = {}
