@@ -186,6 +186,12 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
                 text = p.read_text()
             except FileNotFoundError:
                 raise ConfigError(f"{p}: config file not found") from None
+            except IsADirectoryError:
+                raise ConfigError(f"{p}: is a directory, not a config file (TOML)") from None
+            except UnicodeDecodeError:
+                raise ConfigError(f"{p}: not a text file; a config is TOML") from None
+            except OSError as exc:
+                raise ConfigError(f"{p}: cannot read the config ({exc.strerror or exc})") from None
             where = str(p)
     else:
         where = "config"
@@ -205,10 +211,16 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         raise ConfigError(f"graph.chain: expected 'threads' or 'one', got {graph.chain!r}")
     if graph.reopen not in ("auto", "always", "never"):
         raise ConfigError(f"graph.reopen: expected 'auto', 'always' or 'never', got {graph.reopen!r}")
-    if graph.stall_s <= 0:
-        raise ConfigError(f"graph.stall_s: must be > 0, got {graph.stall_s}")
-    if graph.queue_size < 1:
-        raise ConfigError(f"graph.queue_size: must be >= 1, got {graph.queue_size}")
+    if not 0 < graph.stall_s <= 3600:
+        raise ConfigError(f"graph.stall_s: expected (0, 3600] seconds, got {graph.stall_s}")
+    if not 1 <= graph.queue_size <= 1000:
+        raise ConfigError(f"graph.queue_size: expected 1..1000, got {graph.queue_size}")
+    if not 0 < graph.drain_timeout_s <= 3600:
+        raise ConfigError(f"graph.drain_timeout_s: expected (0, 3600] seconds, got {graph.drain_timeout_s}")
+    if graph.max_reopens < 0:
+        raise ConfigError(f"graph.max_reopens: expected >= 0 (0 = never give up), got {graph.max_reopens}")
+    if not graph.sinks:
+        raise ConfigError("graph.sinks: a graph needs at least one sink (\"null\" discards frames)")
     stages: dict[str, StageSpec] = {}
     used = [graph.source] + graph.stages + graph.sinks
     names = [k for k in raw if k != "graph"] + [n for n in used if n not in raw]

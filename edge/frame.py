@@ -14,6 +14,7 @@ stage or a sink on a parallel edge is reading. Stages derive a new frame with
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -76,9 +77,19 @@ class Intrinsics:
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
         if missing:
             raise FrameError(f"{where}: missing key(s) {', '.join(missing)}")
-        origin = int(d.get("pixel_origin", 0))
-        if origin not in (0, 1):
-            raise FrameError(f"{where}.pixel_origin: expected 0 or 1, got {origin}")
+        origin = d.get("pixel_origin", 0)
+        if origin not in (0, 1) or isinstance(origin, bool):
+            raise FrameError(f"{where}.pixel_origin: expected 0 or 1, got {origin!r}")
+        for k in ("width", "height"):
+            v = d[k]
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 65535:
+                raise FrameError(f"{where}.{k}: expected a whole number of pixels (1..65535), got {v!r}")
+        for k in ("fx", "fy", "cx", "cy"):
+            v = d[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise FrameError(f"{where}.{k}: expected a finite number, got {v!r}")
+        if d["fx"] <= 0 or d["fy"] <= 0:
+            raise FrameError(f"{where}: focal lengths must be > 0, got fx {d['fx']!r}, fy {d['fy']!r}")
         return cls(
             fx=float(d["fx"]),
             fy=float(d["fy"]),

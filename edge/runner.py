@@ -105,12 +105,26 @@ class GraphRunner:
         return "latest" if getattr(self.graph.source[1], "live", False) else "block"
 
     def _fail(self, stage: str, exc: BaseException) -> None:
+        """Record the first failure and stop the graph the graceful way: the source stops, and
+        the frames already past the failing stage still reach every sink (the drain timeout
+        still bounds it)."""
         with self._error_lock:
             if self._error is None:
                 self._error = GraphError(stage, exc, traceback.format_exc())
                 log.error("stage '%s' failed: %s", stage, exc)
         self._stop_source.set()
-        self._abort.set()
+        interrupt = getattr(self.graph.source[1], "interrupt", None)
+        if interrupt is not None:
+            try:
+                interrupt()
+            except Exception as err:  # noqa: BLE001 - stopping must go on
+                log.debug("interrupting the source failed: %s", err)
+
+    def _discard_until_end(self, inbox: Mailbox) -> None:
+        """After a failure: keep taking (and dropping) what arrives, so no producer waits on a
+        mailbox nobody empties, until the end marker comes."""
+        while inbox.get(stop=self._abort) is not EOS:
+            pass
 
     # -- lifecycle -------------------------------------------------------------------
     def _open_all(self) -> None:
@@ -318,6 +332,7 @@ class GraphRunner:
                         forward(item)
             except BaseException as exc:  # noqa: BLE001
                 self._fail(name, exc)
+                self._discard_until_end(inbox)
             finally:
                 forward(EOS)
 
@@ -334,6 +349,7 @@ class GraphRunner:
                     self._consume(name, sink, item)
             except BaseException as exc:  # noqa: BLE001
                 self._fail(name, exc)
+                self._discard_until_end(inbox)
             finally:
                 try:
                     sink.flush()

@@ -8,12 +8,12 @@ from importlib import metadata
 
 import pytest
 
-from edge.doctor import FAIL, OK, check_devices, check_serial, usb_devices
+from edge.doctor import FAIL, OK, WARN, check_devices, check_serial, usb_devices
 
 from conftest import PY, ROOT, arborseg
 from tiny_model import make_bundle
 
-LINE = re.compile(r"^(OK|WARN|FAIL) +(config|library|device|bundle|zenoh|mavlink): \S")
+LINE = re.compile(r"^(OK|WARN|FAIL) +(config|library|cpu|device|bundle|zenoh|mavlink): \S")
 
 
 def free_port(kind=socket.SOCK_STREAM):
@@ -105,11 +105,21 @@ def test_doctor_with_a_bad_bundle_fails_and_says_how_to_fix(tmp_path):
 
 
 def test_doctor_with_a_good_bundle(tmp_path):
+    import numpy as np
+
+    from edge.infer.bundle import load_bundle
+    from edge.infer.selftest import make_probe
+
     bundle = tmp_path / "model"
     make_bundle(bundle, depth_channels=0)
     p = arborseg("doctor", "--config", write_config(tmp_path, bundle), timeout=60)
     lines = report(p)
-    assert status_of(lines, "bundle", f"{bundle}: tiny-0 (tiny-linear), 32x24 RGB, 6 classes, runs on CPUExecutionProvider") == OK
+    what = f"{bundle}: tiny-0 (tiny-linear), 32x24 RGB, 6 classes, runs on CPUExecutionProvider"
+    # without a self-test probe its numerics on this CPU are unchecked: a warning that says how to fix it
+    assert status_of(lines, "bundle", what + "; no self-test probe") == WARN
+    make_probe(load_bundle(bundle), np.random.default_rng(0).integers(0, 256, (24, 32, 3), dtype=np.uint8), None)
+    lines = report(arborseg("doctor", "--config", write_config(tmp_path, bundle), timeout=60))
+    assert status_of(lines, "bundle", what + "; self-test: 100.00 % of the probe's labels match the reference") == OK
     assert status_of(lines, "config", "scene -> infer -> [recorder]") == OK
     assert status_of(lines, "config", f"recorder.out {tmp_path / 'rec'}: writable") == OK
 

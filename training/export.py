@@ -244,10 +244,17 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
     if quant is not None:
         bundle["int8" if precision == "fp32" else "quantization"] = quant
     (out_dir / "model.json").write_text(json.dumps(bundle, indent=1))
-    rgb, depth = probe_images_of(inputs_list[0], bundle)
+    from edge.infer.bundle import BundleError
+
     from .quantize import write_self_test
 
-    bundle["self_test"] = write_self_test(out_dir, rgb, depth)
+    rgb, depth = probe_images_of(inputs_list[0], bundle)
+    try:
+        bundle["self_test"] = write_self_test(out_dir, rgb, depth)
+    except BundleError as exc:
+        # a bundle the edge cannot run (a training-only depth encoding) has nothing to self-test
+        bundle["self_test"] = {"skipped": str(exc)}
+        (out_dir / "model.json").write_text(json.dumps(bundle, indent=1))
     return bundle
 
 

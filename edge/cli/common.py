@@ -16,9 +16,34 @@ def add_config_args(p) -> None:
                    help="override a config key; repeatable (e.g. --set recorded.loop=true)")
 
 
+def positive_int(text: str) -> int:
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number > 0, got {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number > 0, got {v}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    import argparse
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return v
+
+
 def add_run_args(p) -> None:
-    p.add_argument("--frames", type=int, metavar="N", help="stop after N source frames")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--frames", type=positive_int, metavar="N", help="stop after N source frames")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="print a JSON summary at exit (and nothing else on stdout)")
     p.add_argument("--quiet", action="store_true", help="no stats table at exit")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from .common import add_config_args, error, load_or_report, run_graph
+from .common import add_config_args, error, load_or_report, positive_float, positive_int, run_graph
 
 
 def register(sub) -> None:
@@ -12,8 +12,8 @@ def register(sub) -> None:
                        description="Replay data/demo through the default graph into out/demo-recording and print the stats.")
     p.add_argument("--out", default="out/demo-recording", help="where the demo's recording goes (replaced)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
-    p.add_argument("--frames", type=int, help="stop after N frames")
-    p.add_argument("--duration", type=float, help="stop after S seconds (default: 10 s of the looped recording)")
+    p.add_argument("--frames", type=positive_int, help="stop after N frames")
+    p.add_argument("--duration", type=positive_float, help="stop after S seconds (default: 10 s of the looped recording)")
     p.add_argument("--quiet", action="store_true")
     add_config_args(p)
     p.set_defaults(func=main)

@@ -124,6 +124,13 @@ def _write(path: Path, img) -> None:
     atomic_write(path, encode_png(img))
 
 
+def _check_scale(scale: float) -> None:
+    import math
+
+    if not (math.isfinite(scale) and scale > 0):
+        raise UsageError(f"--depth-scale: PNG units per metre must be > 0 (1000 = mm), got {scale:g}")
+
+
 def convert_one(job: dict) -> str:
     """Worker: one depth PNG -> one HHA PNG. Returns '' or an error message naming the file."""
     import numpy as np
@@ -159,6 +166,7 @@ def _jobs(args) -> list[dict]:
     if src.is_file():
         if args.depth_scale is None:
             raise UsageError("--depth-scale is required for a PNG (units per metre: 1000 = mm)")
+        _check_scale(args.depth_scale)
         return [dict(common, depth=str(src), raw=args.raw, out=args.out, scale=args.depth_scale)]
     if not src.is_dir():
         raise UsageError(f"{src}: no such file or directory")
@@ -176,6 +184,7 @@ def _jobs(args) -> list[dict]:
         return jobs
     if args.depth_scale is None:
         raise UsageError("--depth-scale is required for a folder of PNGs (units per metre: 1000 = mm)")
+    _check_scale(args.depth_scale)
     files = sorted(src.glob("*.png"))
     if not files:
         raise UsageError(f"{src}: no .png files")

@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 import sys
 
+from .common import positive_float
+
 
 def register(sub) -> None:
     p = sub.add_parser("mavlink", help="MAVLink tools: monitor the hints a sink sends",
@@ -16,7 +18,7 @@ def register(sub) -> None:
                    help="pymavlink connection string (default udpin:127.0.0.1:14550)")
     m.add_argument("--key", metavar="FILE", help="MAVLink 2 signing key file: accept only correctly signed messages")
     m.add_argument("--allow-unsigned", action="store_true", help="with --key, accept unsigned messages too")
-    m.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    m.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
     m.add_argument("--json", action="store_true", help="one JSON object per event, and a SUMMARY object at the end")
     m.add_argument("--all", action="store_true", help="also print messages that are not our hints")
     m.set_defaults(func=monitor)

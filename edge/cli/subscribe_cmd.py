@@ -7,6 +7,8 @@ import sys
 import threading
 import time
 
+from .common import positive_float, positive_int
+
 
 def register(sub) -> None:
     p = sub.add_parser("subscribe", help="ground station: receive what an edge publishes over zenoh",
@@ -23,8 +25,8 @@ def register(sub) -> None:
     p.add_argument("--serve", type=int, metavar="PORT", help="serve a live page on http://127.0.0.1:PORT/ (0: any free port)")
     p.add_argument("--zenoh-config", metavar="FILE", default="", help="zenoh JSON5 config (TLS, access control)")
     p.add_argument("--shm", action="store_true", help="allow zenoh shared memory (same-host only)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("--frames", type=int, metavar="N", help="stop after N label frames")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
+    p.add_argument("--frames", type=positive_int, metavar="N", help="stop after N label frames")
     p.add_argument("--interval", type=float, default=1.0, metavar="S", help="seconds between status prints (default 1)")
     p.add_argument("--json", action="store_true", help="status lines to stderr; one JSON summary on stdout at exit")
     p.set_defaults(func=main)
@@ -81,6 +83,8 @@ def main(args) -> int:
                 break
             if args.frames is not None and station.streams["labels"].received >= args.frames:
                 break
+            if station.failed is not None:
+                break
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -89,4 +93,7 @@ def main(args) -> int:
         station.stop()
     if args.json:
         print(json.dumps(station.snapshot()))
+    if station.failed is not None:
+        print(f"arborseg: error: subscribe: {station.failed}", file=sys.stderr)
+        return 1
     return 0

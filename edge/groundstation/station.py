@@ -45,6 +45,10 @@ class GroundStation:
         self.overlay_seq: int | None = None
         self.saved = 0
         self.dropped = 0
+        #: samples that could not be decoded (counted and dropped)
+        self.bad_samples = 0
+        #: why the decode thread stopped, when it did (the process then exits non-zero)
+        self.failed: str | None = None
         self._q: queue.Queue[Received] = queue.Queue(maxsize=queue_size)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -119,6 +123,13 @@ class GroundStation:
                     pass
 
     def _work(self) -> None:
+        try:
+            self._decode_loop()
+        except BaseException as exc:  # noqa: BLE001 - reported; the process must not go on deaf
+            self.failed = f"the decode thread died: {type(exc).__name__}: {exc}"
+            log.error("%s", self.failed)
+
+    def _decode_loop(self) -> None:
         while not self._stop.is_set():
             try:
                 item = self._q.get(timeout=0.2)
@@ -130,11 +141,15 @@ class GroundStation:
                     # a publisher appeared after we started: discover what it is
                     self._info_tried = time.monotonic()
                     self.query_info()
-            except schema.SchemaError as exc:
+            except Exception as exc:  # noqa: BLE001 - any sample may be hostile: counted, dropped
                 st = self.streams.get(schema.stream_of(item.key))
                 if st is not None:
                     st.errors += 1
-                log.warning("%s", exc)
+                self.bad_samples += 1
+                if isinstance(exc, schema.SchemaError):
+                    log.warning("%s", exc)
+                else:
+                    log.warning("%s: bad sample dropped (%s: %s)", item.key, type(exc).__name__, exc)
 
     def handle(self, item: Received) -> None:
         stream = schema.stream_of(item.key)
@@ -187,6 +202,7 @@ class GroundStation:
                 "info": self.info,
                 "saved": self.saved,
                 "dropped_in_queue": self.dropped,
+                "bad_samples": self.bad_samples,
             }
 
     def latest_overlay(self) -> tuple[int | None, bytes | None]:

@@ -70,7 +70,10 @@ def _input_spec(d: dict, where: str) -> InputSpec:
     if not (isinstance(shape, list) and len(shape) == 4 and all(isinstance(x, int) for x in shape)):
         raise BundleError(f"{where}: shape: expected [1, C, H, W], got {shape!r}")
     ch = shape[1]
-    norm = d.get("normalisation", {})
+    if "normalisation" not in d:
+        # a silent mean 0 / std 1 would feed the network inputs it never saw (accuracy 0.77 -> 0.56)
+        raise BundleError(f"{where}: missing key 'normalisation' (scale, mean and std of the input)")
+    norm = d["normalisation"]
     if not isinstance(norm, dict):
         raise BundleError(f"{where}: normalisation: expected an object")
     try:
@@ -93,10 +96,16 @@ def load_bundle(path: str | Path) -> ModelBundle:
     mj = p / "model.json"
     if not p.exists():
         raise BundleError(f"{p}: model bundle not found")
+    if not p.is_dir():
+        raise BundleError(f"{p}: not a model bundle (a bundle is a folder holding model.onnx and model.json)")
     try:
         meta = json.loads(mj.read_text())
     except FileNotFoundError:
         raise BundleError(f"{mj}: missing file (a bundle holds model.onnx and model.json)") from None
+    except IsADirectoryError:
+        raise BundleError(f"{mj}: is a directory; model.json must be a file") from None
+    except OSError as exc:
+        raise BundleError(f"{mj}: cannot read it ({exc.strerror or exc})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise BundleError(f"{mj}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):

@@ -13,7 +13,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..classes import SIX, ClassTable, table_from_dict
+from ..classes import SIX, VOID, ClassTable, table_from_dict
 from ..frame import Frame, FrameError, Intrinsics
 from .codec import RecordingError, png16_to_depth, read_png
 from .writer import FORMAT
@@ -63,6 +63,7 @@ class RecordingReader:
         except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
             # a value of the wrong JSON type (a string for a number, a list for an object)
             raise RecordingError(f"{meta_path}: malformed ({type(exc).__name__}: {exc})") from None
+        self._root = self.path.resolve()
         self.entries = self._load_index()
 
     def _read_meta(self, meta_path: Path) -> None:
@@ -70,7 +71,12 @@ class RecordingReader:
             raise RecordingError(f"{meta_path}: format is {self.meta.get('format')!r}, expected {FORMAT!r}")
         try:
             self.intrinsics = Intrinsics.from_dict(self.meta["intrinsics"], f"{meta_path}: intrinsics")
-            self.depth_scale = float(self.meta["depth_scale"])
+            self.depth_scale = self.meta["depth_scale"]
+            if isinstance(self.depth_scale, bool) or not isinstance(self.depth_scale, (int, float)) \
+                    or not math.isfinite(self.depth_scale) or self.depth_scale <= 0:
+                raise RecordingError(f"{meta_path}: depth_scale: PNG units per metre must be a number > 0 "
+                                     f"(1000 = mm), got {self.depth_scale!r}")
+            self.depth_scale = float(self.depth_scale)
         except KeyError as exc:
             raise RecordingError(f"{meta_path}: missing key {exc.args[0]!r}") from None
         except FrameError as exc:
@@ -126,11 +132,32 @@ class RecordingReader:
             e = self.entries[i]
             raise RecordingError(f"{e['_where']}: malformed index entry ({type(exc).__name__}: {exc})") from None
 
+    def _file(self, e: dict, key: str) -> Path:
+        """The path of an index entry's file, which must lie inside the recording."""
+        rel = e[key]
+        if not isinstance(rel, str) or not rel:
+            raise RecordingError(f"{e['_where']}: {key}: expected a file name inside the recording, got {rel!r}")
+        p = (self.path / rel).resolve()
+        if not p.is_relative_to(self._root):
+            raise RecordingError(f"{e['_where']}: {key}: {rel!r} lies outside the recording {self.path}")
+        return p
+
+    def _labels(self, e: dict, key: str) -> np.ndarray | None:
+        if not e.get(key):
+            return None
+        lab = read_png(self._file(e, key), "label8")
+        k = len(self.classes.names)
+        bad = (lab >= k) & (lab != VOID)
+        if bad.any():
+            raise RecordingError(f"{e['_where']}: {key}: class id {int(lab[bad].max())} is not in the recording's "
+                                 f"table {self.classes.id} ({k} classes, void {VOID})")
+        return lab
+
     def _load(self, e: dict) -> RecordedFrame:
-        rgb = read_png(self.path / e["rgb"], "rgb")
-        depth = png16_to_depth(read_png(self.path / e["depth"], "depth16"), self.depth_scale)
-        labels = read_png(self.path / e["labels"], "label8") if e.get("labels") else None
-        pred = read_png(self.path / e["pred"], "label8") if e.get("pred") else None
+        rgb = read_png(self._file(e, "rgb"), "rgb")
+        depth = png16_to_depth(read_png(self._file(e, "depth"), "depth16"), self.depth_scale)
+        labels = self._labels(e, "labels")
+        pred = self._labels(e, "pred")
         pose = np.asarray(e["pose"], np.float64) if e.get("pose") is not None else None
         try:
             frame = Frame.create(

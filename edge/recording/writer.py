@@ -33,6 +33,18 @@ def frame_name(seq: int) -> str:
     return f"{seq:06d}.png"
 
 
+def check_target(path: str | Path, mode: str) -> None:
+    """Can a recording be written at ``path`` in ``mode`` (new | append)? RecordingError if not."""
+    path = Path(path)
+    if mode not in ("new", "append"):
+        raise ValueError(f"mode must be 'new' or 'append', got {mode!r}")
+    if path.exists() and not path.is_dir():
+        raise RecordingError(f"{path}: is a file; a recording is a folder (choose another --out)")
+    index = path / "frames.jsonl"
+    if mode == "new" and index.exists() and index.stat().st_size > 0:
+        raise RecordingError(f"{path}: already holds a recording (frames.jsonl); choose another --out or remove it")
+
+
 def make_meta(intrinsics: Intrinsics, depth_scale: float, classes: ClassTable, producer: dict | None,
               source_id: str, extra: dict | None = None) -> dict:
     return {
@@ -77,16 +89,18 @@ class RecordingWriter:
         self.png_level = png_level
         self.frames_written = 0
         index = self.path / "frames.jsonl"
-        if mode not in ("new", "append"):
-            raise ValueError(f"mode must be 'new' or 'append', got {mode!r}")
-        if mode == "new" and index.exists() and index.stat().st_size > 0:
-            raise RecordingError(f"{self.path}: already holds a recording (frames.jsonl); choose another --out or remove it")
+        check_target(self.path, mode)
         self.path.mkdir(parents=True, exist_ok=True)
         for d in DIRS:
             (self.path / d).mkdir(exist_ok=True)
         meta_path = self.path / "meta.json"
         if mode == "append" and meta_path.exists():
-            old = json.loads(meta_path.read_text())
+            try:
+                old = json.loads(meta_path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise RecordingError(f"{meta_path}: not valid JSON ({exc}); cannot append to this recording") from None
+            if not isinstance(old, dict):
+                raise RecordingError(f"{meta_path}: expected a JSON object; cannot append to this recording")
             if old.get("intrinsics", {}) | {"pixel_origin": 0} != intrinsics.to_dict() | {"pixel_origin": 0}:
                 raise RecordingError(f"{meta_path}: intrinsics differ from the frames being appended")
             self.meta = old

@@ -34,6 +34,10 @@ class OverlayConfig:
     keep: int = 200
 
     def validate(self) -> None:
+        if self.keep < 0:
+            raise ValueError(f"keep: expected >= 0 (0 = keep all), got {self.keep}")
+        if not 0 <= self.period_s <= 3600:
+            raise ValueError(f"period_s: expected 0..3600 seconds, got {self.period_s}")
         if self.format not in ("jpg", "png"):
             raise ValueError(f"format: expected 'jpg' or 'png', got {self.format!r}")
         if not 0.0 <= self.alpha <= 1.0:
@@ -67,6 +71,8 @@ class OverlaySink:
     def open(self, ctx: StageContext) -> None:
         self.ctx = ctx
         self.dir = Path(self.cfg.out)
+        if self.dir.exists() and not self.dir.is_dir():
+            raise ValueError(f"{self.dir}: is a file; overlay.out must be a folder")
         self.dir.mkdir(parents=True, exist_ok=True)
         self.table = TABLES[self.cfg.classes]
         self._last_ns: int | None = None

@@ -1,6 +1,7 @@
 """Source 'recorded': replays an arborseg recording or a TUM RGB-D sequence."""
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 
@@ -25,6 +26,9 @@ class RecordedConfig:
     skip_bad: bool = False
     #: TUM camera calibration: default | fr1 | fr2 | fr3
     tum_camera: str = "default"
+    #: rate = realtime: a jump between two frames' timestamps longer than this (seconds) is cut to
+    #: one frame period and counted (timestamp_gaps), instead of being slept through
+    max_gap_s: float = 1.0
 
     def validate(self) -> None:
         if not self.path:
@@ -33,8 +37,14 @@ class RecordedConfig:
             raise ValueError(f"rate: expected 'fast' or 'realtime', got {self.rate!r}")
         if self.format not in ("auto", "arborseg", "tum"):
             raise ValueError(f"format: expected auto, arborseg or tum, got {self.format!r}")
-        if self.speed <= 0:
-            raise ValueError(f"speed: must be > 0, got {self.speed}")
+        if not 0 < self.speed <= 1000:
+            raise ValueError(f"speed: expected (0, 1000], got {self.speed}")
+        if not 0 < self.max_gap_s <= 3600:
+            raise ValueError(f"max_gap_s: expected (0, 3600] seconds, got {self.max_gap_s}")
+
+
+#: the nominal frame period a cut timestamp gap is replaced by
+GAP_PERIOD_S = 1 / 30
 
 
 class RecordedSource:
@@ -53,6 +63,7 @@ class RecordedSource:
     def __init__(self, config: RecordedConfig) -> None:
         self.cfg = config
         self.reader = None
+        self._stop = threading.Event()
         # paced by the recorded timestamps, a replay is a camera: newest frame wins downstream
         self.live = config.rate == "realtime"
 
@@ -68,6 +79,10 @@ class RecordedSource:
         self._bad_seen = len(self.reader.bad)
         self._t0_rec: int | None = None
         self._t0_host = 0
+        self._last_rec = 0
+        self._last_due = 0
+        self._bad_logged: set[int] = set()
+        self._stop.clear()
         if self._bad_seen:
             ctx.count("bad_frames", self._bad_seen)
             for bad in self.reader.bad:
@@ -75,7 +90,10 @@ class RecordedSource:
 
     def read(self) -> Frame | None:
         r = self.reader
+        bad_in_a_row = 0
         while True:
+            if self._stop.is_set():
+                return None
             if self._i >= len(r):
                 if not self.cfg.loop or len(r) == 0:
                     return None
@@ -90,17 +108,18 @@ class RecordedSource:
                 if not self.cfg.skip_bad:
                     raise
                 self.ctx.count("bad_frames", 1)
-                self.ctx.log.warning("skipping bad frame: %s", exc)
+                if i not in self._bad_logged:  # once per frame, not once per loop
+                    self._bad_logged.add(i)
+                    self.ctx.log.warning("skipping bad frame: %s", exc)
+                bad_in_a_row += 1
+                if bad_in_a_row >= len(r):
+                    raise ValueError(f"{self.cfg.path}: no good frame in a whole pass over the recording "
+                                     f"({len(r)} frames, all bad)") from None
                 continue
             break
         f = rec.frame
         if self.cfg.rate == "realtime":
-            if self._t0_rec is None:
-                self._t0_rec, self._t0_host = f.t_wall_ns, time.monotonic_ns()
-            due = self._t0_host + (f.t_wall_ns - self._t0_rec) / self.cfg.speed
-            delay = (due - time.monotonic_ns()) / 1e9
-            if delay > 0:
-                time.sleep(delay)
+            self._pace(f.t_wall_ns)
         out = Frame.create(
             seq=self._seq,
             source_id=f.source_id,
@@ -115,6 +134,28 @@ class RecordedSource:
         )
         self._seq += 1
         return out
+
+    def _pace(self, t_rec_ns: int) -> None:
+        """Sleep until the recorded time of this frame (scaled by speed) has passed since the
+        first; a gap longer than max_gap_s or a step back in time (a clock jump, a paused capture)
+        is cut to one frame period and counted, and a stop request ends the wait at once."""
+        if self._t0_rec is None:
+            self._t0_rec, self._t0_host = t_rec_ns, time.monotonic_ns()
+        else:
+            step = (t_rec_ns - self._last_rec) / self.cfg.speed / 1e9
+            if step > self.cfg.max_gap_s or step < 0:
+                self.ctx.count("timestamp_gaps", 1)
+                self._t0_rec, self._t0_host = t_rec_ns, self._last_due + int(GAP_PERIOD_S * 1e9)
+        self._last_rec = t_rec_ns
+        due = self._t0_host + (t_rec_ns - self._t0_rec) / self.cfg.speed
+        self._last_due = int(due)
+        delay = (due - time.monotonic_ns()) / 1e9
+        if delay > 0:
+            self._stop.wait(delay)
+
+    def interrupt(self) -> None:
+        """The graph is stopping: end a pacing wait now."""
+        self._stop.set()
 
     def close(self) -> None:
         self.reader = None

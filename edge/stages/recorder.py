@@ -48,7 +48,11 @@ class RecorderSink:
         self.writer: RecordingWriter | None = None
 
     def open(self, ctx: StageContext) -> None:
+        from ..recording.writer import check_target
+
         self.ctx = ctx
+        # at start, not at the first frame: a run must not fail once the drone is in the air
+        check_target(self.cfg.out, self.cfg.mode)
 
     def consume(self, frame: Frame) -> None:
         if self.writer is None:

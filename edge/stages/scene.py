@@ -38,6 +38,15 @@ class SceneConfig:
             raise ValueError(f"width: frame must be at least 8x8, got {self.width}x{self.height}")
         if not 1 < self.hfov_deg < 170:
             raise ValueError(f"hfov_deg: expected 1..170, got {self.hfov_deg}")
+        if self.width > 8192 or self.height > 8192:
+            raise ValueError(f"width: frame must be at most 8192x8192, got {self.width}x{self.height}")
+        if self.frames < 0:
+            raise ValueError(f"frames: expected >= 0 (0 = endless), got {self.frames}")
+        if not 0 <= self.fps <= 1000:
+            raise ValueError(f"fps: expected 0..1000 (0 = as fast as possible), got {self.fps}")
+        if not 0 < self.distance_min <= self.distance_max:
+            raise ValueError(f"distance_min: expected 0 < distance_min <= distance_max, got "
+                             f"{self.distance_min}, {self.distance_max}")
 
 
 class AnalyticSceneSource:

@@ -30,6 +30,8 @@ class SyntheticConfig:
     #: fast = as fast as the graph takes frames; realtime = paced by the recorded timestamps (30 Hz)
     rate: str = "fast"
     speed: float = 1.0
+    #: rate = realtime: a timestamp jump longer than this (seconds) is cut to one frame period
+    max_gap_s: float = 1.0
     loop: bool = False
     skip_bad: bool = False
     #: add the Kinect v2 noise model; false replays the clean depth
@@ -52,7 +54,7 @@ class SyntheticConfig:
                                  min_range_m=self.min_range_m)
 
     def validate(self) -> None:
-        RecordedConfig(path=self.path, rate=self.rate, speed=self.speed).validate()
+        RecordedConfig(path=self.path, rate=self.rate, speed=self.speed, max_gap_s=self.max_gap_s).validate()
         self.noise_config().validate()
 
 
@@ -65,7 +67,8 @@ class SyntheticReplaySource:
         self.cfg = config
         self.live = config.rate == "realtime"
         self.inner = RecordedSource(RecordedConfig(path=config.path, format="arborseg", rate=config.rate,
-                                                   speed=config.speed, loop=config.loop, skip_bad=config.skip_bad))
+                                                   speed=config.speed, loop=config.loop, skip_bad=config.skip_bad,
+                                                   max_gap_s=config.max_gap_s))
         self.noise_cfg = config.noise_config()
 
     def open(self, ctx: StageContext) -> None:
@@ -116,6 +119,9 @@ class SyntheticReplaySource:
         if self._kept_bytes + arr.nbytes <= KEEP_BYTES:
             self._kept[i] = arr
             self._kept_bytes += arr.nbytes
+
+    def interrupt(self) -> None:
+        self.inner.interrupt()
 
     def close(self) -> None:
         self.inner.close()

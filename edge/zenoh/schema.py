@@ -76,10 +76,7 @@ class Attachment:
     def from_bytes(cls, data: bytes | None, where: str) -> "Attachment":
         if data is None:
             raise SchemaError(f"{where}: sample has no attachment (expected the JSON header of schema v{SCHEMA_VERSION})")
-        try:
-            d = json.loads(bytes(data).decode())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise SchemaError(f"{where}: attachment is not UTF-8 JSON ({exc})") from None
+        d = _loads(data, f"{where}: attachment")
         if not isinstance(d, dict):
             raise SchemaError(f"{where}: attachment must be a JSON object, got {type(d).__name__}")
         version = d.get("schema")
@@ -90,12 +87,16 @@ class Attachment:
         if missing:
             raise SchemaError(f"{where}: attachment lacks {', '.join(missing)}")
         try:
-            return cls(seq=int(d["seq"]), t_capture_ns=int(d["t_capture_ns"]), width=int(d["width"]),
+            att = cls(seq=int(d["seq"]), t_capture_ns=int(d["t_capture_ns"]), width=int(d["width"]),
                        height=int(d["height"]), classes=str(d["classes"]), model=str(d["model"]),
                        stream=str(d["stream"]), t_publish_ns=int(d.get("t_publish_ns", 0)),
                        t_source_ns=int(d.get("t_source_ns", 0)), schema=version)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise SchemaError(f"{where}: attachment has a value of the wrong type ({exc})") from None
+        if not (1 <= att.width <= MAX_SIDE and 1 <= att.height <= MAX_SIDE) or att.seq < 0:
+            raise SchemaError(f"{where}: attachment has {att.width}x{att.height} pixels, seq {att.seq} "
+                              f"(expected 1..{MAX_SIDE} per side, seq >= 0)")
+        return att
 
 
 # -- payloads -------------------------------------------------------------------------------
@@ -145,11 +146,28 @@ def encode_json(doc: dict[str, Any]) -> bytes:
     return json.dumps(doc, separators=(",", ":")).encode()
 
 
-def decode_json(data: bytes, where: str) -> dict[str, Any]:
+#: the largest image side a sample may announce
+MAX_SIDE = 16384
+#: a header or document nested deeper than this is refused (Python's parser would recurse
+#: until RecursionError)
+MAX_JSON_BYTES = 1 << 20
+
+
+def _loads(data: bytes, what: str) -> Any:
+    """JSON from bytes, every failure a SchemaError: not UTF-8, not JSON, too large or too deep."""
+    raw = bytes(data)
+    if len(raw) > MAX_JSON_BYTES:
+        raise SchemaError(f"{what}: {len(raw)} bytes of JSON, more than {MAX_JSON_BYTES}")
     try:
-        d = json.loads(bytes(data).decode())
+        return json.loads(raw.decode())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise SchemaError(f"{where}: payload is not UTF-8 JSON ({exc})") from None
+        raise SchemaError(f"{what} is not UTF-8 JSON ({exc})") from None
+    except RecursionError:
+        raise SchemaError(f"{what}: JSON nested too deeply") from None
+
+
+def decode_json(data: bytes, where: str) -> dict[str, Any]:
+    d = _loads(data, f"{where}: payload")
     if not isinstance(d, dict):
         raise SchemaError(f"{where}: expected a JSON object, got {type(d).__name__}")
     if d.get("schema") != SCHEMA_VERSION:

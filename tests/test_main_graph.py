@@ -1,0 +1,52 @@
+"""The shipped graph (edge/default.toml, as `make demo` runs it) on this machine: live semantics,
+per-sink queues, fresh MAVLink hints, also beside a CPU hog. Real zenoh, real MAVLink over UDP to an
+independent listener process, real files."""
+import json
+import socket
+
+import pytest
+
+from conftest import arborseg
+
+
+def _free_port(kind=socket.SOCK_STREAM):
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_the_stats_say_how_many_frames_were_dropped_and_where(tmp_path):
+    p = arborseg("run", "--duration", "5", "--set", "synthetic.loop=true",
+                 "--set", f'zenoh.listen=["tcp/127.0.0.1:{_free_port()}"]',
+                 "--set", f'mavlink.url="udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"',
+                 "--set", f'recorder.out="{tmp_path / "rec"}"', "--set", f'overlay.out="{tmp_path / "ov"}"',
+                 timeout=120)
+    assert p.returncode == 0, p.stderr
+    total = next(l for l in p.stdout.splitlines() if l.startswith("total:"))
+    # the paced replay offers 30 frames/s; what the chain could not take was replaced by a newer frame
+    assert "(newest frame won at synthetic->cleanup" in total, total
+    edges = {l.split(":")[0]: l for l in p.stdout.splitlines() if l.startswith("edge ")}
+    assert "policy=latest capacity=1" in edges["edge synthetic->cleanup"]
+    assert "policy=block capacity=120 drops=0" in edges["edge infer->recorder"]
+    assert "policy=latest capacity=1" in edges["edge infer->zenoh"]
+    lines = (tmp_path / "rec" / "frames.jsonl").read_text().splitlines()
+    chain = int(total.split()[1])
+    assert len(lines) == chain  # the recorder lost nothing the chain finished
+
+
+@pytest.mark.slow
+def test_the_main_graph_beside_a_cpu_hog_drops_frames_and_keeps_hints_fresh():
+    """A hog pinned to core 0 for the whole run: the graph gets slower, but frames are dropped at the
+    chain's entry instead of queueing, and every hint the autopilot receives is fresh."""
+    from edge.bench.pipeline import main_graph
+
+    m = main_graph(12.0, hog_core=0)
+    assert m["hog_ran_throughout"]
+    assert m["drops"] > 0 and set(m["drops_by_edge"]) == {"synthetic->cleanup"}, m["drops_by_edge"]
+    assert m["source_frames"] == m["chain_frames"] + m["drops"]
+    assert m["obstacle_distance_rx_hz"] >= 5.0, m
+    assert m["hint_age_max_ms"] <= 500 and m["rule_violations"] == 0
+    # a queueing graph's latency grows with the run; this one's stays within a few frame periods
+    assert m["capture_to_publish_p99_ms"] < 400
+    assert m["recorded_on_disk"] == m["recorder_frames"] == m["chain_frames"]
+    assert m["tree_accuracy"] > 0.85
