@@ -307,3 +307,38 @@ def test_index_paths_outside_the_recording_and_unknown_class_ids_are_refused(tmp
         r.load(1)
     with pytest.raises(RecordingError, match=r"frames.jsonl:3: labels: class id 9 is not in the recording's table"):
         r.load(2)
+
+
+# -- smaller ----------------------------------------------------------------------------------
+def test_masked_depth_removes_the_leaves_of_the_configured_class_table():
+    from edge.frame import Frame, Intrinsics
+    from edge.zenoh import schema
+    from edge.zenoh.publisher import ZenohConfig, ZenohPublisherSink
+
+    intr = Intrinsics(fx=50.0, fy=50.0, cx=3.5, cy=1.5, width=8, height=4)
+    frame = Frame.create(seq=0, source_id="t", intrinsics=intr, rgb=np.zeros((4, 8, 3), np.uint8),
+                         depth=np.full((4, 8), 2.0, np.float32))
+    labels = np.zeros((4, 8), np.uint8)
+    labels[:, 4:] = 3  # leaf in tree4, branch in tree6
+    for classes, leaf_cols_kept in (("tree4", False), ("tree6", True)):
+        sink = ZenohPublisherSink(ZenohConfig(classes=classes))
+        payload, _ = sink._encode(schema.MASKED_DEPTH, frame, labels, "m")
+        mm = schema.decode_depth_mm(payload, "test", (4, 8))
+        assert (mm[:, :4] == 2000).all()
+        assert ((mm[:, 4:] == 2000).all() if leaf_cols_kept else (mm[:, 4:] == 0).all()), classes
+
+
+def test_saved_files_of_a_restarted_edge_do_not_overwrite_earlier_ones(tmp_path):
+    station = _station()
+    station.save_dir = tmp_path
+    for d in ("labels", "overlay", "masked_depth"):
+        (tmp_path / d).mkdir()
+    station.handle(_good_labels_item(7))
+    station.handle(_good_labels_item(7))  # the same seq again, as after a restart
+    assert sorted(p.name for p in (tmp_path / "labels").iterdir()) == ["000007-1.png", "000007.png"]
+
+
+def test_a_subscriber_that_gets_nothing_says_so():
+    p = arborseg("subscribe", "--connect", "tcp/127.0.0.1:9", "--duration", "1", "--json", timeout=60)
+    assert p.returncode == 0 and "Traceback" not in p.stderr
+    assert "nothing arrived in" in p.stderr and "tcp/127.0.0.1:9" in p.stderr

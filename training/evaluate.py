@@ -120,7 +120,7 @@ def recordings_under(data: str | Path) -> list[Path]:
 
 
 def evaluate_bundle(bundle: str | Path, data: str | Path, noise: bool = False, limit: int = 0,
-                    threads: int = 1, progress: bool = False) -> dict:
+                    threads: int = 1, progress: bool = False, overrides: list[str] | None = None) -> dict:
     """Metrics of a model bundle on labelled recordings, through the edge graph as it runs on the robot:
     the synthetic replay source (Kinect v2 noise if ``noise``), cleanup, hha and infer with onnxruntime's
     default settings (self-test included). Per-species totals under ``groups``."""
@@ -156,7 +156,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, noise: bool = False, l
         group = str(meta.get("species", rec.name))
         cfg = load_config(None, ['graph.sinks=["null"]', 'graph.mode="sequential"', f'synthetic.path="{rec}"',
                                  'synthetic.rate="fast"', "synthetic.loop=false", f"synthetic.noise={str(noise).lower()}",
-                                 f'hha.bundle="{b.path}"', f'infer.bundle="{b.path}"', f"infer.threads={threads}"])
+                                 f'hha.bundle="{b.path}"', f'infer.bundle="{b.path}"', f"infer.threads={threads}"]
+                          + list(overrides or []))
         shipped = instantiate(cfg)
         g = Graph(source=shipped.source, stages=shipped.stages, sinks=[("collect", Collect())])
         GraphRunner(g, GraphOptions(mode="sequential", max_frames=limit or None)).run()

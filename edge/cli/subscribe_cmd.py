@@ -91,8 +91,14 @@ def main(args) -> int:
         if page is not None:
             page.stop()
         station.stop()
+    snap = station.snapshot()
     if args.json:
-        print(json.dumps(station.snapshot()))
+        print(json.dumps(snap))
+    if not any(s["received"] for s in snap["streams"].values()):
+        waited = time.monotonic() - t0
+        print(f"arborseg: subscribe: nothing arrived in {waited:.0f} s from {', '.join(settings.connect)} "
+              f"(robot {args.robot}, camera {args.camera}): is the edge running there, and does its access "
+              "control admit this client?", file=sys.stderr)
     if station.failed is not None:
         print(f"arborseg: error: subscribe: {station.failed}", file=sys.stderr)
         return 1

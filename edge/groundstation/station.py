@@ -185,6 +185,11 @@ class GroundStation:
         if self.save_dir is None:
             return
         path = self.save_dir / sub / name
+        k = 1
+        while path.exists():
+            # an edge that restarted counts seq from 0 again: keep what an earlier frame wrote
+            path = self.save_dir / sub / f"{Path(name).stem}-{k}{Path(name).suffix}"
+            k += 1
         atomic_write(path, data)  # a reader never sees half a file
         self.saved += 1
 

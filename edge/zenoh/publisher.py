@@ -89,6 +89,8 @@ class ZenohPublisherSink:
     def __init__(self, config: ZenohConfig) -> None:
         self.cfg = config
         self.table = TABLES[config.classes]
+        #: masked depth removes this table's leaf pixels (tree6: 5, tree4: 3)
+        self.leaf = self.table.index("leaf")
         self.session = None
         self.publishers: dict[str, object] = {}
         self._queryable = None
@@ -205,7 +207,7 @@ class ZenohPublisherSink:
             payload = schema.encode_labels(labels, c.png_level)
         elif stream == schema.MASKED_DEPTH:
             depth = frame.depth_clean if frame.depth_clean is not None else frame.depth
-            payload = schema.encode_depth_mm(render.masked_depth_mm(depth, labels), c.png_level)
+            payload = schema.encode_depth_mm(render.masked_depth_mm(depth, labels, (self.leaf,)), c.png_level)
         elif stream == schema.OVERLAY:
             payload = schema.encode_jpeg(render.overlay(frame.rgb, labels, self.table, c.overlay_alpha),
                                          c.overlay_quality)

@@ -8,10 +8,11 @@ from ..classes import ClassTable
 
 #: masked_depth is uint16 millimetres: 1 unit = 1/1000 m, 0 = invalid or removed
 DEPTH_SCALE = 1000.0
-LEAF = 5
+#: the leaf id of the six-class table; other tables pass their own (ClassTable.index("leaf"))
+SIX_LEAF = 5
 
 
-def masked_depth_mm(depth_m: np.ndarray, labels: np.ndarray, remove: tuple[int, ...] = (LEAF,)) -> np.ndarray:
+def masked_depth_mm(depth_m: np.ndarray, labels: np.ndarray, remove: tuple[int, ...] = (SIX_LEAF,)) -> np.ndarray:
     """Depth in uint16 millimetres with the pixels of the ``remove`` classes set to 0.
 
     Invalid depth (NaN, <= 0, beyond 65.535 m) is 0 too: downstream mapping treats 0 as

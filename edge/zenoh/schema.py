@@ -93,9 +93,10 @@ class Attachment:
                        t_source_ns=int(d.get("t_source_ns", 0)), schema=version)
         except (TypeError, ValueError, OverflowError) as exc:
             raise SchemaError(f"{where}: attachment has a value of the wrong type ({exc})") from None
-        if not (1 <= att.width <= MAX_SIDE and 1 <= att.height <= MAX_SIDE) or att.seq < 0:
+        # 0x0 and seq -1: a sample that belongs to no frame (the stats stream)
+        if not (0 <= att.width <= MAX_SIDE and 0 <= att.height <= MAX_SIDE) or att.seq < -1:
             raise SchemaError(f"{where}: attachment has {att.width}x{att.height} pixels, seq {att.seq} "
-                              f"(expected 1..{MAX_SIDE} per side, seq >= 0)")
+                              f"(expected 0..{MAX_SIDE} per side, seq >= -1)")
         return att
 
 
