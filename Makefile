@@ -1,6 +1,7 @@
 # ArborSeg: the two commands. Both set up everything they need, idempotently.
 #   make demo   replay the bundled recording through the stream graph and print the stats
 #   make test   the whole test suite (what CI runs)
+#   make test-fast   the quick tier (tests not marked slow), for the edit-test loop
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -14,7 +15,7 @@ MAVPROXY := MAVProxy==1.8.75
 # depthai warns "USB protocol not available" on every import where there is no USB (CI, containers)
 export DEPTHAI_LEVEL ?= error
 
-.PHONY: demo test venv venv-test apt-test clean bench
+.PHONY: demo test test-fast venv venv-test apt-test clean bench
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -52,6 +53,9 @@ demo: venv
 
 test: venv-test
 	$(PY) -m pytest -q
+
+test-fast: venv-test
+	$(PY) -m pytest -q -m "not slow"
 
 bench: venv
 	$(VENV)/bin/arborseg bench pipeline

@@ -244,6 +244,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
                 raise ConfigError(f"{key}: '{n}' (kind {stages[n].kind}) is a {r}, not a {role}")
     if len(set(used)) != len(used):
         raise ConfigError(f"graph: a stage name is used twice in {used}")
+    check_fields(graph, stages)
     pipeline = PipelineConfig(graph=graph, stages=stages, raw=raw)
     # Cross-stage checks (a model bundle against the encoding stage before it, ...).
     for name in used:
@@ -254,6 +255,51 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             except ValueError as exc:
                 raise ConfigError(f"{name}: {exc}") from None
     return pipeline
+
+
+def _need_text(need) -> str:
+    return f"frame.{need}" if isinstance(need, str) else " or ".join(f"frame.{n}" for n in need)
+
+
+def check_fields(graph: GraphConfig, stages: dict[str, StageSpec]) -> None:
+    """Every Frame field a stage or sink declares it reads is written by the source or a stage
+    before it (edge.stage: READS / WRITES)."""
+    from .infer.bundle import BundleError
+    from .stage import declared_reads, declared_writes
+
+    def reads(name: str):
+        spec = stages[name]
+        try:
+            return declared_reads(spec.cls, spec.config)
+        except BundleError:
+            return ()  # the stage's own check (check_pipeline) names what is wrong with its bundle
+
+    src = stages[graph.source]
+    have = set(declared_writes(src.cls, src.config))
+    chain = [(f"graph.stages[{i}]", n) for i, n in enumerate(graph.stages)]
+    sinks = [(f"graph.sinks[{i}]", n) for i, n in enumerate(graph.sinks)]
+    for key, name in chain + sinks:
+        for need in reads(name):
+            options = (need,) if isinstance(need, str) else tuple(need)
+            if not have & set(options):
+                writers = sorted(k for k in KINDS if _writes_any(k, options))
+                hint = f" (written by: {', '.join(writers)})" if writers else ""
+                raise ConfigError(f"{key}: '{name}' (kind {stages[name].kind}) reads {_need_text(need)}, which neither "
+                                  f"the source '{graph.source}' nor a stage before it writes{hint}")
+        if (key, name) in chain:
+            have |= set(declared_writes(stages[name].cls, stages[name].config))
+
+
+def _writes_any(kind: str, fields: tuple[str, ...]) -> bool:
+    from .stage import declared_writes
+
+    cls = resolve(kind)
+    if getattr(cls, "ROLE", None) != "stage":
+        return False
+    try:
+        return bool(set(declared_writes(cls, cls.Config())) & set(fields))
+    except Exception:  # noqa: BLE001 - a kind whose defaults cannot be built writes nothing we can name
+        return False
 
 
 def instantiate(cfg: PipelineConfig):

@@ -24,11 +24,13 @@ LIBRARIES: dict[str, tuple[tuple[str, ...], tuple[str, ...], str, bool]] = {
     "zenoh": (("eclipse-zenoh",), ("zenoh",), "pip install eclipse-zenoh", True),
     "pymavlink": (("pymavlink",), ("mavlink",), "pip install pymavlink", True),
     "opencv": (("opencv-python-headless", "opencv-python", "opencv-contrib-python"), (), "pip install 'opencv-python-headless<5'", True),
-    "depthai": (("depthai",), ("oakd",), "pip install 'arborseg[oakd]' (depthai 3)", False),
+    "depthai": (("depthai",), ("oakd",), "pip install -e '.[oakd]' (depthai 3)", False),
     "pylibfreenect2": (("pylibfreenect2",), ("kinect2",),
-                       "build libfreenect2 from source, then pip install 'arborseg[kinect]' (see docs/deploy.md)", False),
+                       "build libfreenect2 from source, then pip install -e '.[kinect]' (see docs/deploy.md)", False),
 }
 
+#: sources that need no hardware: a missing autopilot is a warning there, not a failure
+HARDWARE_FREE_SOURCES = ("recorded", "synthetic", "scene", "flaky_scene")
 OAK_VENDOR = "03e7"
 KINECT_VENDOR, KINECT_PRODUCTS = "045e", ("02c4", "02d8")
 ZENOH_KEYS = ("connect", "endpoint", "endpoints", "router", "peer")
@@ -312,6 +314,24 @@ def check_zenoh(endpoint: str, timeout_s: float = 2.0) -> Check:
     return Check(OK, "zenoh", f"{endpoint}: session open in {ms:.0f} ms, {len(peers)} peer(s)/router(s) answer")
 
 
+def check_listen(name: str, endpoint: str) -> Check:
+    """A peer that listens (the edge's own zenoh endpoint): the address must be free to bind."""
+    import socket
+
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto not in ("tcp", "udp") or not port.isdigit():
+        return Check(WARN, "zenoh", f"[{name}] listens on {endpoint}: not checked (only tcp/udp HOST:PORT are)")
+    kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
+    with socket.socket(socket.AF_INET6 if host.startswith("[") else socket.AF_INET, kind) as s:
+        try:
+            s.bind((host.strip("[]"), int(port)))
+        except OSError as exc:
+            return Check(FAIL, "zenoh", f"[{name}] listens on {endpoint}: cannot bind it ({exc.strerror})",
+                         "another process holds the port (a running edge?); stop it or set zenoh.listen to a free one")
+    return Check(OK, "zenoh", f"[{name}] listens on {endpoint}: free to bind; the ground station connects there")
+
+
 # -- MAVLink ---------------------------------------------------------------------------------
 def check_mavlink(url: str, timeout_s: float = 3.0) -> Check:
     """Wait for a HEARTBEAT from another system on url, sending our own so a udpout peer learns us."""
@@ -372,12 +392,22 @@ def check_config(path: str | None, overrides: list[str]) -> tuple[list[Check], d
     for name, spec in cfg.stages.items():
         target = getattr(spec.config, "out", None) if spec.kind == "recorder" else None
         if target:
-            out.append(check_writable(name, target))
+            out.append(check_writable(name, target, spec.config.mode))
     return out, raw
 
 
-def check_writable(name: str, target: str) -> Check:
-    p = Path(target).absolute()
+def check_writable(name: str, target: str, mode: str = "new") -> Check:
+    """The recorder's folder can be made and written, and holds no recording it would refuse."""
+    from .recording import RecordingError
+    from .recording.writer import check_target
+    from .rundir import expand
+
+    p = Path(expand(target)).absolute()
+    try:
+        check_target(p, mode)
+    except RecordingError as exc:
+        return Check(FAIL, "config", f"{name}.out {exc}",
+                     f"set {name}.out to a new folder, or {name}.mode = \"append\" to continue that recording")
     probe = p
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
@@ -414,7 +444,10 @@ def run_checks(config: str | None, overrides: list[str], zenoh: list[str] | None
     if not endpoints:
         for name, table in tables_of_kind(raw, "zenoh"):
             ep = first_key(table, ZENOH_KEYS)
-            if ep is None:
+            listen = table.get("listen") if isinstance(table.get("listen"), list) else []
+            if ep is None and listen:
+                checks += [check_listen(name, str(e)) for e in listen]
+            elif ep is None:
                 checks.append(Check(WARN, "zenoh", f"[{name}] names no endpoint ({'/'.join(ZENOH_KEYS)}); not checked",
                                     "set the endpoint the ground station listens on, or pass --zenoh ENDPOINT"))
             endpoints += ep if isinstance(ep, list) else [ep] if ep else []
@@ -422,8 +455,14 @@ def run_checks(config: str | None, overrides: list[str], zenoh: list[str] | None
         checks.append(check_zenoh(str(ep), timeout_s))
     if not endpoints and not tables_of_kind(raw, "zenoh"):
         checks.append(Check(OK, "zenoh", "not used by this config"))
+    hardware_free = config_kinds(raw).get(raw.get("graph", {}).get("source", "recorded") if isinstance(
+        raw.get("graph"), dict) else "recorded") in HARDWARE_FREE_SOURCES
     for url in mav_urls:
-        checks.append(check_mavlink(str(url), timeout_s))
+        c = check_mavlink(str(url), timeout_s)
+        if c.status == FAIL and hardware_free and "no heartbeat" in c.what:
+            # a replay on a desk has no autopilot; the hints still go out, nobody listens
+            c = Check(WARN, "mavlink", c.what + " (this profile replays a recording: no autopilot is expected)", c.fix)
+        checks.append(c)
     if not mav_urls:
         if tables_of_kind(raw, "mavlink"):
             checks.append(Check(WARN, "mavlink", f"no MAVLink URL in the config ({'/'.join(MAVLINK_KEYS)}); not checked",

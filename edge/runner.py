@@ -83,6 +83,8 @@ class GraphRunner:
         self._error: GraphError | None = None
         self._error_lock = threading.Lock()
         self._opened: list[tuple[str, object]] = []
+        #: the source said its stream is over (a finite replay), rather than a limit or a stop
+        self.source_ended = False
         names = [graph.source[0]] + [n for n, _ in graph.stages] + [n for n, _ in graph.sinks]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -222,6 +224,7 @@ class GraphRunner:
                 current = src_name
                 frame = self._read(src_name, source)
                 if frame is None:
+                    self.source_ended = True
                     break
                 n += 1
                 for name, stage in self.graph.stages:
@@ -300,6 +303,7 @@ class GraphRunner:
                 while not self._stop_source.is_set() and not self._limits_reached(n, t0):
                     frame = self._read(name, source)
                     if frame is None:
+                        self.source_ended = True
                         break
                     n += 1
                     if first_out is not None:

@@ -4,6 +4,18 @@ A stage is a thin adapter: it owns its resources (files, sessions, sockets) betw
 open() and close(), and turns frames into frames. It does not time itself or count
 its own throughput: the runner does (see edge.metrics). What a stage wants to report
 beyond that (a fallback taken, a send error) goes through ``ctx.count``.
+
+What a kind declares, as class attributes (edge.config checks them before anything runs,
+the runner builds the edges from them):
+
+- ``ROLE``: "source", "stage" or "sink"; ``Config``: its settings dataclass (the schema);
+- ``READS``: the Frame fields it needs; an entry that is a tuple means "at least one of";
+  ``WRITES``: the Frame fields it fills in. A stage whose needs depend on its settings
+  defines ``reads(config)`` / ``writes(config)`` instead. A chain in which a stage reads a
+  field no earlier stage writes is a config error;
+- sources: ``live`` (delivers at capture pace: the newest frame wins at the chain's entry);
+- sinks: ``input`` (an InputPolicy for its own mailbox) and ``background`` (its thread runs
+  at a lower priority).
 """
 from __future__ import annotations
 
@@ -39,6 +51,21 @@ NEWEST = InputPolicy("latest", 1)
 
 #: how much lower a background thread runs (nice increment): it takes spare CPU, not the chain's
 BACKGROUND_NICE = 10
+
+
+Need = str | tuple[str, ...]
+
+
+def declared_reads(cls, config) -> tuple[Need, ...]:
+    """What a kind needs from the frame, for these settings."""
+    fn = getattr(cls, "reads", None)
+    return tuple(fn(config)) if fn is not None else tuple(getattr(cls, "READS", ()))
+
+
+def declared_writes(cls, config) -> tuple[str, ...]:
+    """What a kind fills in, for these settings."""
+    fn = getattr(cls, "writes", None)
+    return tuple(fn(config)) if fn is not None else tuple(getattr(cls, "WRITES", ()))
 
 
 def input_policy(sink) -> InputPolicy | None:

@@ -37,7 +37,7 @@ class ReopeningSource:
     def __init__(self, inner: Source, policy: ReopenPolicy | None = None) -> None:
         self.inner = inner
         self.policy = policy or ReopenPolicy()
-        self.live = getattr(inner, "live", True)
+        self.live = getattr(inner, "live", False)
         self._reader: threading.Thread | None = None
         self._results: queue.Queue = queue.Queue(maxsize=1)
         self._want = threading.Event()

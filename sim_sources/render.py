@@ -37,7 +37,7 @@ def create_context(require: str | None = None):
     try:
         import moderngl
     except ImportError as exc:
-        raise RendererUnavailable(f"moderngl is not installed ({exc}); pip install 'arborseg[sim]'") from None
+        raise RendererUnavailable(f"moderngl is not installed ({exc}); pip install -e '.[sim]'") from None
     # ARBORSEG_LIBEGL picks a libEGL (a vendor's, or a wrong one to see the error path)
     kwargs = {"libegl": os.environ["ARBORSEG_LIBEGL"]} if os.environ.get("ARBORSEG_LIBEGL") else {}
     try:

@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 
 from edge.config import ConfigError, apply_overrides, load_config, parse_value
@@ -83,3 +85,43 @@ def test_validate_cli(tmp_path):
     assert p.returncode == 2 and "recorded.lop: unknown key" in p.stderr
     p = arborseg("validate", tmp_path / "nope.toml")
     assert p.returncode == 2 and "nope.toml: config file not found" in p.stderr
+
+
+def test_every_kind_declares_its_role_config_and_frame_fields():
+    from edge.registry import KINDS, resolve
+    from edge.stage import declared_reads, declared_writes
+
+    for kind in KINDS:
+        cls = resolve(kind)
+        assert cls.ROLE in ("source", "stage", "sink") and dataclasses.is_dataclass(cls.Config), kind
+        has_reads = hasattr(cls, "READS") or hasattr(cls, "reads")
+        has_writes = hasattr(cls, "WRITES") or hasattr(cls, "writes")
+        if cls.ROLE == "source":
+            assert has_writes and {"rgb", "depth"} <= set(declared_writes(cls, cls.Config())), kind
+        elif cls.ROLE == "stage":
+            assert has_reads and has_writes, kind
+        else:
+            assert has_reads, kind
+        if kind != "infer":  # its needs depend on the bundle it names
+            assert isinstance(declared_reads(cls, cls.Config()), tuple)
+
+
+@pytest.mark.parametrize("overrides,needle", [
+    (['graph.stages=["cleanup", "infer"]'], "graph.stages[1]: 'infer' (kind infer) reads frame.hha, which neither "
+                                             "the source 'synthetic' nor a stage before it writes (written by: hha)"),
+    (['graph.stages=["cleanup"]'], "graph.sinks[0]: 'zenoh' (kind zenoh) reads frame.labels"),
+    (['graph.source="oakd"', 'graph.stages=[]', 'graph.sinks=["overlay"]'], "reads frame.labels or frame.gt_labels"),
+    (['graph.source="oakd"', 'graph.stages=[]', 'graph.sinks=["mavlink"]', "mavlink.use_gt_labels=false"],
+     "graph.sinks[0]: 'mavlink' (kind mavlink) reads frame.labels"),
+])
+def test_a_stage_that_reads_what_nothing_before_it_writes_is_a_config_error(overrides, needle):
+    with pytest.raises(ConfigError) as e:
+        load_config(None, overrides)
+    assert needle in str(e.value)
+
+
+def test_the_declared_fields_of_the_default_graph_chain_up():
+    cfg = load_config(None)
+    assert cfg.graph.stages == ["cleanup", "hha", "infer"]
+    # a replay with ground truth can feed the overlay without a network
+    load_config(None, ['graph.stages=[]', 'graph.sinks=["overlay", "recorder"]'])

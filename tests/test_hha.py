@@ -8,14 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import ROOT, SHARED, arborseg
+from conftest import ROOT, arborseg
 from edge.depth.gravity import gravity_from_normals, gravity_from_normals_reference
 from edge.depth.hha import HhaRanges, compute_hha, estimate_gravity, hha
 from edge.frame import Frame, FrameError, Intrinsics
 from edge.synthetic import Cylinder, camera_pose, gravity_in_camera, render
 
-REF = SHARED / "reference" / "hha"
-needs_ref = pytest.mark.skipif(not REF.is_dir(), reason=f"reference HHA frames not found at {REF} (../shared/reference/hha)")
+REF = ROOT / "tests" / "data" / "hha_reference"
 
 
 def ref_intrinsics(w, h):
@@ -31,7 +30,6 @@ def load_ref(folder, scale, ref_name):
     return d.astype(np.float64) / scale, raw, ref, ref_intrinsics(d.shape[1], d.shape[0])
 
 
-@needs_ref
 def test_reference_640x480_without_mask_is_identical():
     depth, _, ref, intr = load_ref("nyu_640x480", 10000.0, "hha_reference_nomask.png")
     out = hha(depth, intr, encoding="gupta")
@@ -40,7 +38,6 @@ def test_reference_640x480_without_mask_is_identical():
         assert np.array_equal(out[..., c], ref[..., c]), f"channel {'RGB'[c]}: {np.mean(out[..., c] != ref[..., c]):.5f} differ"
 
 
-@needs_ref
 def test_reference_560x425_with_mask_within_tolerance():
     depth, raw, ref, intr = load_ref("nyu_560x425", 1000.0, "hha_reference.png")
     res = compute_hha(depth, intr, encoding="gupta", missing=raw == 0)
@@ -57,7 +54,6 @@ def test_reference_560x425_with_mask_within_tolerance():
     assert 1.5 < math.degrees(math.acos(res.gravity[1])) < 3.0
 
 
-@needs_ref
 def test_cli_single_frame_writes_rgb_png_matching_reference(tmp_path):
     out = tmp_path / "hha.png"
     p = arborseg("hha", REF / "nyu_640x480" / "depth.png", "--depth-scale", 10000, "--intrinsics",

@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, SHARED
+from conftest import ROOT
 from edge.depth import hha_numba
 from edge.depth.gravity import GravityEstimateError
 from edge.depth.hha import compute_hha, estimate_gravity, hha
@@ -25,8 +25,7 @@ from edge.synthetic import camera_pose, gravity_in_camera, render
 
 needs_numba = pytest.mark.skipif(not hha_numba.numba_available(),
                                  reason="numba not importable or ARBORSEG_NO_NUMBA set: no compiled path to compare")
-REF = SHARED / "reference" / "hha"
-needs_ref = pytest.mark.skipif(not REF.is_dir(), reason=f"reference HHA frames not found at {REF}")
+REF = ROOT / "tests" / "data" / "hha_reference"
 
 
 def both(depth, intr, **kw):
@@ -44,7 +43,6 @@ def tree_scene(w=160, h=120, pitch_deg=15.0):
 
 
 @needs_numba
-@needs_ref
 @pytest.mark.parametrize("folder,scale,masked", [("nyu_640x480", 10000.0, False), ("nyu_640x480", 10000.0, True),
                                                   ("nyu_560x425", 1000.0, False), ("nyu_560x425", 1000.0, True)])
 def test_reference_frames_identical_to_numpy_path(folder, scale, masked):

@@ -155,7 +155,7 @@ def test_missing_library_gives_install_instructions(monkeypatch):
 
     with pytest.raises(Kinect2Unavailable, match="build-libfreenect2.sh") as e:
         src.open(StageContext(name="kinect2"))
-    assert "pip install 'arborseg[kinect]'" in str(e.value)
+    assert "pip install -e '.[kinect]'" in str(e.value)
 
 
 def test_record_kinect2_without_library_fails_fast_with_instructions(tmp_path):

@@ -15,7 +15,7 @@ from .kinect2_convert import HEIGHT, WIDTH
 INSTALL_HELP = (
     "the Kinect v2 needs libfreenect2 built from source and the pylibfreenect2 wrapper: "
     "run `sudo deploy/build-libfreenect2.sh` (installs libfreenect2 into /usr/local), then "
-    "`LIBFREENECT2_INSTALL_PREFIX=/usr/local pip install 'arborseg[kinect]'`; "
+    "`LIBFREENECT2_INSTALL_PREFIX=/usr/local pip install -e '.[kinect]'`; "
     "a USB 3 host controller is required"
 )
 #: libfreenect2 Frame.timestamp ticks are 0.1 ms, in a uint32 counter

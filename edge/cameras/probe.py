@@ -11,9 +11,9 @@ from typing import Any
 
 # (distribution, what needs it, how to get it)
 LIBRARIES = [
-    ("depthai", "oakd source", "pip install 'arborseg[oakd]'"),
+    ("depthai", "oakd source", "pip install -e '.[oakd]'"),
     ("pylibfreenect2", "kinect2 source", "sudo deploy/build-libfreenect2.sh, then "
-                                         "LIBFREENECT2_INSTALL_PREFIX=/usr/local pip install 'arborseg[kinect]'"),
+                                         "LIBFREENECT2_INSTALL_PREFIX=/usr/local pip install -e '.[kinect]'"),
     ("onnxruntime", "segmentation", "pip install arborseg"),
     ("eclipse-zenoh", "zenoh sinks", "pip install arborseg"),
     ("pymavlink", "MAVLink sink", "pip install arborseg"),

@@ -20,7 +20,7 @@ def register(sub) -> None:
 
 
 def main(args) -> int:
-    overrides = [f'recorder.out="{args.out}"']
+    overrides = [f'recorder.out="{args.out}"', f'overlay.out="{Path(args.out).parent / "demo-overlay"}"']
     if args.frames is None and args.duration is None:
         # The bundled recording is 48 frames (1.6 s at 30 Hz): loop it for a demo one can watch.
         args.duration = 10.0
@@ -32,8 +32,8 @@ def main(args) -> int:
     if getattr(src, "path", None) and not Path(src.path).exists():
         error(f"{src.path}: the demo recording is missing; run from the repository root")
         return 2
-    out = Path(args.out)
-    if out.exists():
-        shutil.rmtree(out)
+    for out in (Path(args.out), Path(args.out).parent / "demo-overlay"):
+        if out.exists():
+            shutil.rmtree(out)
     print(f"demo: {cfg.graph.source} {getattr(src, 'path', '')} -> {' -> '.join(cfg.graph.stages) or '(no stages)'} -> {', '.join(cfg.graph.sinks)}")
     return run_graph(cfg, args)

@@ -78,7 +78,7 @@ def _module_present(module: str) -> bool:
 
 def _unavailable(module: str, exc: BaseException) -> int:
     print(f"arborseg: error: this verb needs {module}, which failed to import: {exc}\n"
-          f"  install the extras it needs, e.g. pip install 'arborseg[train,sim]'", file=sys.stderr)
+          f"  install the extras it needs, e.g. pip install -e '.[train,sim]'", file=sys.stderr)
     return 2
 
 
@@ -98,6 +98,11 @@ def main(argv: list[str] | None = None) -> int:
         rc = args.func(args)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as exc:
+        from .common import missing_module_hint
+
+        print(f"arborseg: error: {args.verb}: {missing_module_hint(exc)}", file=sys.stderr)
+        return 2
     return int(rc or 0)
 
 

@@ -9,6 +9,8 @@ from ..stage import StageContext
 class CleanupStage:
     ROLE = "stage"
     Config = CleanupConfig
+    READS = ("depth",)
+    WRITES = ("depth_clean",)
 
     def __init__(self, config: CleanupConfig) -> None:
         self.cfg = config

@@ -95,6 +95,8 @@ class HhaConfig:
 class HhaStage:
     ROLE = "stage"
     Config = HhaConfig
+    READS = ("depth",)  # depth_clean when an earlier cleanup stage made it
+    WRITES = ("hha",)
 
     def __init__(self, config: HhaConfig) -> None:
         self.cfg = config

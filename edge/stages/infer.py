@@ -53,6 +53,13 @@ class InferConfig:
 class InferenceStage:
     ROLE = "stage"
     Config = InferConfig
+    WRITES = ("labels", "confidence")
+
+    @staticmethod
+    def reads(config: InferConfig):
+        """rgb, and the depth encoding (frame.hha) for an RGB-D bundle."""
+        b = load_bundle(config.bundle)
+        return ("rgb", "hha") if b.depth is not None else ("rgb",)
 
     def __init__(self, config: InferConfig) -> None:
         self.cfg = config

@@ -47,6 +47,7 @@ class Kinect2Config:
 class Kinect2Source:
     ROLE = "source"
     Config = Kinect2Config
+    WRITES = ("rgb", "depth", "gravity", "camera_height")
     live = True
 
     def __init__(self, config: Kinect2Config) -> None:

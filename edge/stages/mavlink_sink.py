@@ -133,6 +133,11 @@ class MavlinkConfig:
 class MavlinkSink:
     ROLE = "sink"
     Config = MavlinkConfig
+    WRITES = ()
+
+    @staticmethod
+    def reads(config: MavlinkConfig):
+        return ("depth", ("labels", "gt_labels") if config.use_gt_labels else "labels")
     #: a hint from the newest frame only: an older one would be stale by the time it is sent
     input = NEWEST
 

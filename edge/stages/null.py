@@ -15,6 +15,7 @@ class NullConfig:
 class NullSink:
     ROLE = "sink"
     Config = NullConfig
+    READS = ()
 
     def __init__(self, config: NullConfig | None = None) -> None:
         self.frames = 0

@@ -84,6 +84,7 @@ IMU_FIRST_WAIT_S = 0.5
 class OakdSource:
     ROLE = "source"
     Config = OakdConfig
+    WRITES = ("rgb", "depth", "gravity")
     #: reconnects with its own backoff after an unplug; the graph does not wrap it again
     reconnects_itself = True
 

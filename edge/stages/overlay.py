@@ -61,6 +61,7 @@ def overlay_panel(frame: Frame, table, alpha: float) -> np.ndarray | None:
 class OverlaySink:
     ROLE = "sink"
     Config = OverlayConfig
+    READS = ("rgb", ("labels", "gt_labels"))
     input = NEWEST
     #: image files may trail the chain; they take spare CPU, not the network's
     background = True
@@ -69,8 +70,10 @@ class OverlaySink:
         self.cfg = config
 
     def open(self, ctx: StageContext) -> None:
+        from ..rundir import expand
+
         self.ctx = ctx
-        self.dir = Path(self.cfg.out)
+        self.dir = Path(expand(self.cfg.out))
         if self.dir.exists() and not self.dir.is_dir():
             raise ValueError(f"{self.dir}: is a file; overlay.out must be a folder")
         self.dir.mkdir(parents=True, exist_ok=True)

@@ -57,6 +57,7 @@ class RecordedSource:
 
     ROLE = "source"
     Config = RecordedConfig
+    WRITES = ("rgb", "depth", "gt_labels", "gravity", "camera_height", "pose")
     #: a replay's faults are errors to report, not a device to reopen
     replay = True
 

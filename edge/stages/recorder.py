@@ -1,6 +1,7 @@
 """Sink 'recorder': writes frames into a crash-safe recording (docs/recording-format.md)."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from ..frame import Frame
@@ -10,8 +11,8 @@ from ..stage import InputPolicy, StageContext
 
 @dataclass
 class RecorderConfig:
-    #: output directory
-    out: str = "out/recording"
+    #: output directory; {run} becomes this run's id (its start time)
+    out: str = "out/runs/{run}/recording"
     #: store the predicted labels (frame.labels) in pred/
     store_pred: bool = True
     #: store ground truth (frame.gt_labels) in labels/
@@ -38,11 +39,14 @@ class RecorderConfig:
 class RecorderSink:
     ROLE = "sink"
     Config = RecorderConfig
+    READS = ("rgb", "depth")
     #: PNG encoding and writes run beside the chain, on spare CPU
     background = True
 
     def __init__(self, config: RecorderConfig) -> None:
-        self.cfg = config
+        from ..rundir import expand
+
+        self.cfg = dataclasses.replace(config, out=expand(config.out))
         # lossless, behind a queue of its own: a live chain never waits for a disk hiccup
         self.input = InputPolicy("block", config.queue_frames)
         self.writer: RecordingWriter | None = None
@@ -76,6 +80,4 @@ class RecorderSink:
 
 
 def _without_gt(frame: Frame) -> Frame:
-    import dataclasses
-
     return dataclasses.replace(frame, gt_labels=None)

@@ -52,6 +52,7 @@ class SceneConfig:
 class AnalyticSceneSource:
     ROLE = "source"
     Config = SceneConfig
+    WRITES = ("rgb", "depth", "gt_labels", "gravity", "camera_height", "pose")
 
     def __init__(self, config: SceneConfig) -> None:
         self.cfg = config

@@ -61,6 +61,7 @@ class SyntheticConfig:
 class SyntheticReplaySource:
     ROLE = "source"
     Config = SyntheticConfig
+    WRITES = ("rgb", "depth", "gt_labels", "gravity", "camera_height", "pose")
     replay = True
 
     def __init__(self, config: SyntheticConfig) -> None:

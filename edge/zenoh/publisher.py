@@ -83,6 +83,10 @@ class _Latest:
 class ZenohPublisherSink:
     ROLE = "sink"
     Config = ZenohConfig
+    @staticmethod
+    def reads(config: ZenohConfig):
+        labels = {"pred": "labels", "gt": "gt_labels", "pred_or_gt": ("labels", "gt_labels")}[config.labels_from]
+        return ("rgb", "depth", labels)
     #: a ground station wants the newest frame, not a backlog
     input = NEWEST
 
