@@ -4,6 +4,7 @@ the process for leaks.
 
     python deploy/soak.py                       # 10 minutes, data/demo looped -> null sink
     python deploy/soak.py --minutes 2 --bundle models/default   # with the inference stage
+    python deploy/soak.py --default-graph --minutes 30          # the shipped graph, as make demo runs it
     nice -n 10 python deploy/soak.py --json     # one JSON object on stdout
 
 The run is `arborseg run --set recorded.loop=true --set recorded.rate=fast --duration S`. Every
@@ -51,7 +52,23 @@ def threads(pid: int) -> int | None:
         return None
 
 
+def _free_port(kind: int) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def command(args) -> list[str]:
+    if args.default_graph:
+        import socket
+
+        # edge/default.toml unchanged but for its outputs: a temporary folder, free loopback ports
+        return [sys.executable, "-m", "edge.cli.main", "run", "--json", "--duration", str(args.minutes * 60),
+                "--set", "synthetic.loop=true", "--out", args.out,
+                "--set", f'zenoh.listen=["tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"]',
+                "--set", f'mavlink.url="udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"']
     cmd = [sys.executable, "-m", "edge.cli.main", "run", "--json", "--duration", str(args.minutes * 60),
            "--set", f"recorded.path={json.dumps(str(Path(args.recording).resolve()))}",
            "--set", "recorded.loop=true", "--set", "recorded.rate=fast", "--set", 'graph.sinks=["null"]']
@@ -85,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--minutes", type=float, default=10.0, help="length of the replay (default 10)")
     p.add_argument("--recording", default=str(ROOT / "data" / "demo"), help="recording to loop (default data/demo)")
     p.add_argument("--bundle", help="model bundle: add the inference stage to the graph")
+    p.add_argument("--default-graph", action="store_true",
+                   help="soak the shipped graph (edge/default.toml, synthetic replay looped at 30 Hz, every sink) "
+                        "instead of replay -> null")
     p.add_argument("--threads", type=int, default=2, help="infer.threads (default 2)")
     p.add_argument("--interval", type=float, default=5.0, help="seconds between samples (default 5)")
     p.add_argument("--warmup", type=float, default=60.0, help="seconds before the memory baseline is taken (default 60)")
@@ -95,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.minutes <= 0 or args.interval <= 0:
         p.error("--minutes and --interval must be > 0")
     warmup = min(args.warmup, args.minutes * 60 / 3)
+    import tempfile
+
+    tmp = tempfile.TemporaryDirectory(prefix="arborseg-soak-")
+    args.out = tmp.name
 
     proc = subprocess.Popen(command(args), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.monotonic()
@@ -126,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.samples:
         Path(args.samples).write_text("t_s,rss_kb,fds,threads\n" + "".join(f"{t:.1f},{r},{f},{th}\n" for t, r, f, th in samples))
     summary = json.loads(stdout)
-    result = {"name": "soak", "minutes": args.minutes, "graph": "recorded(loop) -> " + ("infer -> " if args.bundle else "") + "null",
+    tmp.cleanup()
+    graph = ("shipped (edge/default.toml): synthetic(loop, realtime) -> cleanup -> hha -> infer -> zenoh, mavlink, "
+             "overlay, recorder" if args.default_graph else "recorded(loop) -> " + ("infer -> " if args.bundle else "") + "null")
+    result = {"name": "soak", "minutes": args.minutes, "graph": graph,
               "frames": summary["frames"], "fps": summary["fps"], "samples": len(samples),
               **growth(samples, warmup)}
     result["pass"] = result["memory_growth_pct"] < args.max_growth and result["fd_growth"] <= 0

@@ -1,14 +1,16 @@
 """The stream-graph runner: source -> stage chain -> fan-out to sinks.
 
 Two modes with the same graph and the same metrics:
-- ``threaded``: one thread per source, stage and sink, a bounded Mailbox on each edge;
+- ``threaded``: a thread for the source, for each sink, and for the chain of stages (one
+  thread per stage with ``chain = "threads"``, one for the whole chain with ``"one"``), a
+  bounded Mailbox in front of each; a sink's mailbox follows the policy the sink declares;
 - ``sequential``: one thread, frame by frame, deterministic (replay, tests, benchmarks).
 
 The runner owns timing (per-stage latency, fps, capture-to-done latency) and drop
-counts. A failing stage stops the whole graph; run() then raises GraphError naming the
-stage. A stop request (SIGINT/SIGTERM from the CLI) stops the source, lets the frames
-in flight drain and flushes every sink; a drain that takes too long is cut short so
-nothing can hang.
+counts. A failing stage stops the whole graph the graceful way (the frames already past
+it still reach the sinks); run() then raises GraphError naming the stage. A stop request
+(SIGINT/SIGTERM from the CLI) stops the source, lets the frames in flight drain and
+flushes every sink; a drain that takes too long is cut short so nothing can hang.
 """
 from __future__ import annotations
 
@@ -56,8 +58,7 @@ class GraphOptions:
     def from_config(cls, graph, max_frames: int | None = None, duration_s: float | None = None) -> "GraphOptions":
         """The runner's options from a validated [graph] table (edge.config.GraphConfig)."""
         return cls(mode=graph.mode, policy=graph.policy, queue_size=graph.queue_size, chain=graph.chain,
-                   max_frames=max_frames,
-                   duration_s=duration_s, drain_timeout_s=graph.drain_timeout_s)
+                   max_frames=max_frames, duration_s=duration_s, drain_timeout_s=graph.drain_timeout_s)
 
 
 @dataclass

@@ -367,3 +367,31 @@ def test_stage_resolution_model_keeps_frames_smaller_than_the_network_input():
     g = gravity_in_camera(pose)
     out = s.process(make_frame(intr, depth, gravity=g))
     assert np.array_equal(out.hha, hha(depth, intr, encoding=s.encoding, gravity=g, ranges=s.rng))
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_a_single_plane_does_not_determine_gravity(backend):
+    """Looking straight down at the ground, or face-on at a wall: every normal is the same, and the
+    scheme would return whatever it started from. That estimate is refused."""
+    from edge.depth.gravity import GravityUnsupported
+
+    intr = small_intr(160, 120)
+    rng = np.random.default_rng(0)
+    plane = np.full(intr.shape, 2.5) + rng.normal(0, 0.003, intr.shape)
+    with pytest.raises(GravityUnsupported, match="does not determine 'up'"):
+        estimate_gravity(plane, intr, backend=backend)
+    # a pitched view of ground and trunks is supported (and right, see above)
+    _, depth, _ = render(intr, camera_pose(4.0, 0.7, 1.6, pitch=math.radians(15)))
+    estimate_gravity(depth, intr, backend=backend)
+
+
+def test_the_stage_flags_an_unsupported_estimate_and_keeps_the_last_good_gravity():
+    intr = small_intr(160, 120)
+    s, counts = stage(encoding="normalized", gravity="estimate")
+    _, depth, _ = render(intr, camera_pose(4.0, 0.7, 1.6, pitch=math.radians(15)))
+    s.process(make_frame(intr, depth))
+    good = s.last_gravity.copy()
+    wall = np.full(intr.shape, 2.5) + np.random.default_rng(1).normal(0, 0.003, intr.shape)
+    f = s.process(make_frame(intr, wall, seq=1))
+    assert "hha_gravity_unsupported" in f.flags and counts.c["hha_gravity_unsupported"] == 1
+    assert np.allclose(s.last_gravity, good)

@@ -130,3 +130,39 @@ def rotation_to_gravity(g: np.ndarray) -> np.ndarray:
     axis /= np.linalg.norm(axis)
     s = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
     return np.eye(3) + math.sin(phi) * s + (1.0 - math.cos(phi)) * (s @ s)
+
+
+#: an estimate is supported when at least this share of the normals are floor-like (within 15
+#: degrees of g) ...
+MIN_FLOOR_SHARE = 0.02
+#: ... or the wall-like normals (within 15 degrees of perpendicular to g) span two directions:
+#: the second-largest eigenvalue of their scatter at least this share of the largest
+MIN_WALL_SPREAD = 0.02
+
+
+class GravityUnsupported(GravityEstimateError):
+    """The normals do not determine gravity (one plane only: the ground seen from above, a wall)."""
+
+
+def gravity_support(normals: np.ndarray, g: np.ndarray) -> tuple[float, float]:
+    """(floor share, wall spread) of unit normals (3 x K) for the estimate g; see MIN_FLOOR_SHARE
+    and MIN_WALL_SPREAD. A single plane gives (0, ~0) whatever g the scheme settled on."""
+    n = np.asarray(normals, np.float64)
+    if n.shape[1] == 0:
+        return 0.0, 0.0
+    s = np.abs(np.asarray(g, np.float64) @ n)
+    floor = float(np.count_nonzero(s > math.cos(math.radians(STAGES_DEG[-1])))) / n.shape[1]
+    walls = n[:, s < math.sin(math.radians(STAGES_DEG[-1]))]
+    if walls.shape[1] < 2:
+        return floor, 0.0
+    ev = np.linalg.eigvalsh(walls @ walls.T)  # ascending
+    return floor, float(ev[1] / ev[2]) if ev[2] > 0 else 0.0
+
+
+def check_support(normals: np.ndarray, g: np.ndarray) -> None:
+    """Raise GravityUnsupported when the normals cannot have determined g."""
+    floor, spread = gravity_support(normals, g)
+    if floor < MIN_FLOOR_SHARE and spread < MIN_WALL_SPREAD:
+        raise GravityUnsupported(f"gravity: the scene does not determine 'up' ({100 * floor:.1f} % floor-like "
+                                 f"normals, wall spread {spread:.3f}: one plane, such as the ground seen from "
+                                 "above or a wall seen face-on)")

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from ..frame import FrameError, Intrinsics
-from .gravity import GravityEstimateError, gravity_from_normals, rotation_to_gravity
+from .gravity import GravityEstimateError, check_support, gravity_from_normals, rotation_to_gravity
 from .hha_float32 import angle_deg_f32, estimate_gravity_f32, height_cm_f32, scale_u8
 from .normals import FitInput, fit_input, plane_normals_from
 
@@ -183,7 +183,9 @@ def _estimate_from(z_cm, valid, intrinsics, min_normals, prepared: FitInput | No
     n2 = np.stack([a[keep] * inv_norm, b[keep] * inv_norm, c[keep] * inv_norm])
     if n2.shape[1] < min_normals:
         raise GravityEstimateError(f"gravity: only {n2.shape[1]} normals (need {min_normals})")
-    return gravity_from_normals(n2)
+    g = gravity_from_normals(n2)
+    check_support(n2, g)
+    return g
 
 
 def geometry(depth_m: np.ndarray, intrinsics: Intrinsics, *, gravity=None, camera_height: float | None = None,

@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from ..frame import Intrinsics
-from .gravity import gravity_from_normals, rotation_to_gravity
+from .gravity import check_support, gravity_from_normals, rotation_to_gravity
 from .normals import local_plane_fit
 
 #: pixels of the full grid per gravity-grid step: about one per 160 pixels of width, at most 4
@@ -162,7 +162,9 @@ def estimate_gravity_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsic
     # each subsampled normal stands for stride^2 pixels of the full grid
     if n.shape[1] * stride * stride < min_normals:
         raise GravityEstimateError(f"gravity: only about {n.shape[1] * stride * stride} normals (need {min_normals})")
-    return gravity_from_normals(n)
+    g = gravity_from_normals(n)
+    check_support(n, g)
+    return g
 
 
 def scale_u8(x: np.ndarray, lo: float, hi: float, invert: bool = False, unit: float = 1.0) -> np.ndarray:

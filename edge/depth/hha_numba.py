@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 from ..frame import Intrinsics
-from .gravity import DOWN, ITERATIONS, STAGES_DEG, GravityEstimateError, _update, rotation_to_gravity
+from .gravity import (DOWN, ITERATIONS, STAGES_DEG, GravityEstimateError, GravityUnsupported, _update, check_support,
+                      rotation_to_gravity)
 
 from .hha import ANGLE_RADIUS, FLOOR_FALLBACK_CM, GRAVITY_RADIUS
 
@@ -130,7 +131,9 @@ def _estimate(p: _Prepared, min_normals: int) -> np.ndarray:
     k = int(K.gravity_normals(*p.fit_args(GRAVITY_RADIUS), nx, ny, nz))
     if k < min_normals:
         raise GravityEstimateError(f"gravity: only {k} normals (need {min_normals})")
-    return gravity_from_compact_normals(nx, ny, nz, k, workspace=p.ws)
+    g = gravity_from_compact_normals(nx, ny, nz, k, workspace=p.ws)
+    check_support(np.stack([nx[:k], ny[:k], nz[:k]]), g)
+    return g
 
 
 def gravity_from_compact_normals(nx: np.ndarray, ny: np.ndarray, nz: np.ndarray, k: int,
@@ -219,6 +222,9 @@ def warm_up() -> float:
     missing = np.zeros((h, w), bool)
     missing[10:14, 10:14] = True
     ws = Workspace()
-    gupta_image(depth, intr, None, None, missing, 10, ws)
+    try:
+        gupta_image(depth, intr, None, None, missing, 10, ws)  # the gravity kernels
+    except GravityUnsupported:
+        pass  # a single plane does not determine "up"; the kernels have run
     gupta_image(depth, intr, np.array([0.0, 1.0, 0.0]), 1.5, None, 10, ws)
     return time.perf_counter() - t

@@ -1,8 +1,10 @@
 """Stage 'hha': writes frame.hha from frame.depth_clean (else frame.depth).
 
 Gravity comes from the frame (IMU, simulator) when it has one; otherwise it is estimated
-from the depth. When that fails (too few valid pixels) the stage falls back to the last
-gravity it used, or to the configured one, and counts it (``hha_gravity_fallback``).
+from the depth. When that fails (too few valid pixels, or a scene that does not determine
+"up": one plane, such as the ground seen from above or a wall seen face-on, counted as
+``hha_gravity_unsupported``) the stage falls back to the last gravity it used, or to the
+configured one, and counts it (``hha_gravity_fallback``).
 A frame without any valid depth gets an all-zero HHA and the flag ``hha_all_invalid``.
 
 ``resolution`` picks the size HHA is computed at: the frame's, the model's input size
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..depth.gravity import GravityEstimateError
+from ..depth.gravity import GravityEstimateError, GravityUnsupported
 from ..depth.hha import ENCODINGS, HhaRanges, compute_hha
 from ..depth.resample import decimate, upsample_nearest
 from ..frame import Frame
@@ -153,6 +155,10 @@ class HhaStage:
         try:
             res = compute_hha(depth, intr, gravity=gravity, **kw)
         except GravityEstimateError as exc:
+            if isinstance(exc, GravityUnsupported):
+                # a wrong "up" corrupts every height and angle: flagged, and the last good one used
+                self.ctx.count("hha_gravity_unsupported", 1)
+                flags.add("hha_gravity_unsupported")
             self.ctx.count("hha_gravity_fallback", 1)
             self.ctx.log.debug("hha: %s; using the last gravity", exc)
             flags.add("hha_gravity_fallback")
