@@ -3,7 +3,6 @@ errors), or a counted skip; never a traceback, a hang, a silent wrong output or 
 import json
 import signal
 import subprocess
-import sys
 import time
 
 import numpy as np

@@ -207,7 +207,7 @@ def test_a_network_that_breaks_the_bundle_contract_is_refused_at_open(tmp_path, 
 def test_a_frame_with_nonfinite_logits_is_dropped_and_counted(tmp_path, frame_factory):
     """Finite on zeros at open, NaN on a real frame: the frame yields no labels (hints go stale, never 'clear')."""
     import onnx
-    from onnx import TensorProto, helper
+    from onnx import helper
 
     make_bundle(tmp_path / "b")
     m = onnx.load(str(tmp_path / "b" / "model.onnx"))

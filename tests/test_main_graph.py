@@ -1,7 +1,6 @@
 """The shipped graph (edge/default.toml, as `make demo` runs it) on this machine: live semantics,
 per-sink queues, fresh MAVLink hints, also beside a CPU hog. Real zenoh, real MAVLink over UDP to an
 independent listener process, real files."""
-import json
 import socket
 
 import pytest

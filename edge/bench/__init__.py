@@ -62,3 +62,17 @@ def parse_size(text: str) -> tuple[int, int]:
     if w < 8 or h < 8:
         raise ValueError(f"--size: too small: {text}")
     return w, h
+
+
+def end_process(proc, timeout: float = 10.0, terminate: bool = True):
+    """Stop a helper process (SIGTERM first unless ``terminate`` is False) and collect its output;
+    one that does not end within ``timeout`` is killed. Returns (stdout, stderr)."""
+    import subprocess
+
+    if terminate and proc.poll() is None:
+        proc.terminate()
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import parse_size
+from . import end_process, parse_size
 
 
 class MemorySource:
@@ -225,11 +225,7 @@ def main_graph(seconds: float, overrides: list[str] | None = None, hog_core: int
                 summary = runner.run()
                 hog_ran = hog.running() if hog_core is not None else None
         finally:
-            sub.terminate()
-            try:
-                sub.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                sub.kill()
+            end_process(sub)
             try:
                 mon.wait(timeout=seconds + 30)
             except subprocess.TimeoutExpired:
@@ -312,11 +308,7 @@ def full_graph(frames, fps: float, seconds: float, tmp: Path, overrides: list[st
     try:
         summary = GraphRunner(g, GraphOptions.from_config(cfg.graph)).run()
     finally:
-        sub.terminate()
-        try:
-            sub.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            sub.kill()
+        end_process(sub)
     return summary
 
 

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from . import parse_size, stats
+from . import end_process, parse_size, stats
 
 
 def add_arguments(p) -> None:
@@ -108,11 +108,7 @@ def run(args) -> dict:
         raw_pub.undeclare()
     finally:
         sink.close()
-        try:
-            recv.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            recv.kill()
-            recv.communicate()
+        end_process(recv, terminate=False)
     png = np.asarray(result["latency_ms"]["png"][10:])
     raw = np.asarray(result["latency_ms"]["raw"][10:])
     if png.size == 0 or raw.size == 0:

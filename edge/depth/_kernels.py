@@ -16,7 +16,7 @@ reference frame (measured), so the uint8 output is the numpy path's.
   sum along the row. The validity-mask moments (count, sum dx, dx^2, dy, dx dy, dy^2) run in
   int64, so they are exact; a column or window whose count drops to 0 has its float sums
   reset to exactly 0, so an empty window gives the NaN normal as the reference's zero sums do
-  (the residues of pitfall 8 in the notes cannot occur).
+  (no float residue of an emptied running sum can fake a normal).
 - Collinear samples (a singular normal matrix: integer determinant 0) give no normal, as
   normals._singular_windows does.
 - Gravity: one fused pass over the compacted unit normals (dot with g -> floor/wall class ->

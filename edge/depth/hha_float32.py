@@ -13,12 +13,12 @@ windows cut by holes or the border (~6 % of pixels at 7x7 on the bench scene) ar
 and solved with the closed-form adjugate of the 3x3 normal matrix, whose entries are sums of
 small integers (exact in float32). Sums over an empty window are direct sums of zeros, so
 exactly 0: the normal is (0, 0, 0) -> angle 180, as the reference's "empty window is NaN"
-rule (pitfall 8 of the notes cannot happen).
+rule (no float residue of an emptied running sum can fake a normal).
 
 Where it differs from the exact (float64) path: the data sums (1/Z weighted by 1, dx, dy)
 are float32, about 1e-7 relative. The angle differs by well under 0.1 degree on
 well-supported pixels (7x7 window with 0 or >= 11 valid samples); on windows with 1-10
-samples the fit is ill-conditioned and any two implementations disagree (pitfall 10).
+samples the fit is ill-conditioned and any two implementations disagree.
 tests/test_hha_fast.py states and checks the tolerances.
 
 Gravity, when it has to be estimated here, comes from 21x21-footprint plane fits on a

@@ -278,7 +278,7 @@ class MavlinkSink:
 
     def obstacle_message(self, frame: Frame):
         """The OBSTACLE_DISTANCE fields for ``frame`` (None without labels or when nothing was seen)."""
-        from ..mavlink.obstacle import UINT16_MAX, encode_distances, obstacle_message, sector_distances
+        from ..mavlink.obstacle import encode_distances, obstacle_message, sector_distances
 
         c = self.cfg
         depth, labels = self._inputs(frame)
