@@ -341,3 +341,28 @@ def test_a_subscriber_that_gets_nothing_says_so():
     p = arborseg("subscribe", "--connect", "tcp/127.0.0.1:9", "--duration", "1", "--json", timeout=60)
     assert p.returncode == 0 and "Traceback" not in p.stderr
     assert "nothing arrived in" in p.stderr and "tcp/127.0.0.1:9" in p.stderr
+
+
+def test_a_tiny_frame_through_hha_is_a_one_line_error(tmp_path):
+    from edge.depth.hha import compute_hha
+    from edge.frame import FrameError, Intrinsics
+
+    intr = Intrinsics(fx=10.0, fy=10.0, cx=0.0, cy=0.0, width=1, height=1)
+    with pytest.raises(FrameError, match="1x1 is too small for HHA"):
+        compute_hha(np.full((1, 1), 2.0, np.float32), intr, encoding="normalized", gravity=np.array([0.0, 1.0, 0.0]))
+    rec = tmp_path / "rec"
+    record_scene(rec, 2, size=("8", "8"))
+    meta = json.loads((rec / "meta.json").read_text())
+    p = arborseg("run", "--set", "graph.source=recorded", "--set", f'recorded.path="{rec}"', "--set", 'graph.stages=["hha"]',
+                 "--set", 'graph.sinks=["null"]', "--set", 'hha.encoding="normalized"', "--set", 'hha.gravity="estimate"')
+    assert "Traceback" not in p.stderr and meta["intrinsics"]["width"] == 8
+
+
+def test_a_model_json_that_is_a_folder_is_one_line(tmp_path):
+    from tiny_model import make_bundle
+
+    make_bundle(tmp_path / "b")
+    (tmp_path / "b" / "model.json").unlink()
+    (tmp_path / "b" / "model.json").mkdir()
+    p = arborseg("run", "--set", f'infer.bundle="{tmp_path / "b"}"', "--set", f'hha.bundle="{tmp_path / "b"}"')
+    _one_line_error(p, "model.json: is a directory; model.json must be a file")

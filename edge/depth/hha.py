@@ -101,6 +101,10 @@ class HhaResult:
     notes: list[str] = field(default_factory=list)
 
 
+#: the smallest image side HHA is computed for (a 1-pixel side has no neighbourhood to fit)
+MIN_SIDE = 2
+
+
 def check_depth_input(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -> np.ndarray:
     """Type, shape and unit checks; returns float64 metres with invalid as NaN."""
     return _checked_depth(depth_m, intrinsics, where).astype(np.float64, copy=False)
@@ -115,6 +119,9 @@ def _checked_depth(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -
     if depth_m.shape != intrinsics.shape:
         raise FrameError(f"{where}: expected {intrinsics.height}x{intrinsics.width} (HxW) to match the intrinsics, "
                          f"got {depth_m.shape[0]}x{depth_m.shape[1]}")
+    if min(depth_m.shape) < MIN_SIDE:
+        raise FrameError(f"{where}: {depth_m.shape[1]}x{depth_m.shape[0]} is too small for HHA "
+                         f"(at least {MIN_SIDE}x{MIN_SIDE} pixels)")
     sample = depth_m[::7, ::7]
     sample = sample[np.isfinite(sample) & (sample > 0)]
     if sample.size:
