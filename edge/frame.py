@@ -218,6 +218,11 @@ class Frame:
     def shape(self) -> tuple[int, int]:
         return self.intrinsics.shape
 
+    @property
+    def best_depth(self) -> np.ndarray:
+        """depth_clean when a cleanup stage made it, else the source's depth."""
+        return self.depth_clean if self.depth_clean is not None else self.depth
+
     def derive(self, *, flags: frozenset[str] | set[str] | None = None, **arrays: np.ndarray | None) -> "Frame":
         """A shallow copy with derived arrays set; seq, timestamps and geometry are kept.
 

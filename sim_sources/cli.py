@@ -14,16 +14,7 @@ PAPER_TREES = 40
 PAPER_FRAMES = 720
 
 
-def _size(text: str) -> tuple[int, int]:
-    import argparse
-
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH such as 512x424, got {text!r}") from None
-    if w < 8 or h < 8:
-        raise argparse.ArgumentTypeError(f"too small: {text} (at least 8x8)")
-    return w, h
+from edge.sizes import size_arg as _size
 
 
 def register(sub) -> None:

@@ -13,6 +13,8 @@ import json
 import os
 import tempfile
 
+from edge.sizes import parse_size
+
 
 def conv_macs(model, inputs) -> int:
     import torch
@@ -45,7 +47,7 @@ def main(argv=None) -> int:
                    help="ARCH[@SCALE]: SCALE = the factor the graph resizes the input by")
     p.add_argument("--width-mult", type=float, default=1.0)
     a = p.parse_args(argv)
-    w, h = (int(x) for x in a.size.split("x"))
+    w, h = parse_size(a.size)
     for item in a.arch:
         arch, _, sc = item.partition("@")
         scale = float(sc) if sc else 1.0

@@ -272,13 +272,12 @@ def register_export(sub) -> None:
 def _export(args) -> int:
     from .export import export
 
+    from edge.sizes import parse_size
+
     try:
-        size = None
-        if args.size:
-            w, h = (int(x) for x in args.size.lower().split("x"))
-            size = (w, h)
-    except ValueError:
-        return _fail(f"--size: expected WxH such as 512x424, got {args.size!r}")
+        size = parse_size(args.size) if args.size else None
+    except ValueError as exc:
+        return _fail(str(exc))
     try:
         b = export(args.run, args.out, size, args.keep_scale, args.int8, args.bench, fp16_weights=args.fp16_weights,
                    precision=args.precision)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 
+from edge.sizes import parse_size
+
 
 def main(argv=None) -> int:
     import torch
@@ -19,7 +21,7 @@ def main(argv=None) -> int:
     p.add_argument("out")
     p.add_argument("--size", default="512x424", help="input size WxH (default 512x424)")
     a = p.parse_args(argv)
-    w, h = (int(x) for x in a.size.lower().split("x"))
+    w, h = parse_size(a.size)
     net = build(ModelSpec(arch="rgb_hha", num_classes=6, depth_channels=3, pretrained=False)).eval()
     ins = (torch.zeros(1, 3, h, w), torch.zeros(1, 3, h, w))
     with torch.no_grad():

@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+from ..sizes import parse_size  # noqa: F401 - the benches take --size through here
+
 BENCHES: dict[str, tuple[str, str]] = {
     "pipeline": ("edge.bench.pipeline", "frames through the runner: replay -> recorder, and the runner's own overhead"),
     "hha": ("edge.bench.hha", "HHA encoding (gupta with gravity estimation, normalized with gravity given) vs a straightforward baseline"),
@@ -54,14 +56,13 @@ def stats(name: str, samples_ms, **extra) -> dict:
             "fps": 1000.0 / med if med > 0 else None, "n": int(a.size), **extra}
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--size: expected WxH such as 512x424, got {text!r}") from None
-    if w < 8 or h < 8:
-        raise ValueError(f"--size: too small: {text}")
-    return w, h
+def free_port(kind: int | None = None) -> int:
+    """A free loopback port (TCP, or the given socket kind) for a helper process of a bench."""
+    import socket
+
+    with socket.socket(socket.AF_INET, kind or socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def end_process(proc, timeout: float = 10.0, terminate: bool = True):

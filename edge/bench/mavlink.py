@@ -23,7 +23,7 @@ import threading
 
 import numpy as np
 
-from . import parse_size, stats, timings_ms
+from . import free_port, parse_size, stats, timings_ms
 
 
 def add_arguments(p) -> None:
@@ -37,12 +37,6 @@ def add_arguments(p) -> None:
     p.add_argument("--unique", type=int, default=16, help="distinct scene frames rendered beforehand (default 16)")
     p.add_argument("--bundle", metavar="DIR", help="put an 'infer' stage with this model bundle (an rgb-only model, "
                    "there is no hha stage in this graph) before the sink, so hints come from predicted labels")
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _rate(ns) -> float | None:
@@ -75,7 +69,7 @@ def run(args) -> dict:
     w, h = parse_size(args.size)
     if args.seconds <= 0 or args.fps <= 0 or args.rate <= 0:
         raise ValueError("--seconds, --fps and --rate must be > 0")
-    port = _free_udp_port()
+    port = free_port(socket.SOCK_DGRAM)
     mon = _start_monitor(f"udpin:127.0.0.1:{port}", args.seconds + 4.0)
     cfg = MavlinkConfig(url=f"udpout:127.0.0.1:{port}", obstacle_rate_hz=args.rate)
     cfg.validate()

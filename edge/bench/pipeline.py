@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import end_process, parse_size
+from . import end_process, free_port, parse_size
 
 
 class MemorySource:
@@ -207,7 +207,7 @@ def main_graph(seconds: float, overrides: list[str] | None = None, hog_core: int
     from .host import CpuHog
     from .mavlink import _start_monitor
 
-    port, udp = _free_port(), _free_port(socket.SOCK_DGRAM)
+    port, udp = free_port(), free_port(socket.SOCK_DGRAM)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_config(None, [
             "synthetic.loop=true", f'zenoh.listen=["tcp/127.0.0.1:{port}"]', 'zenoh.model_id="bench"',
@@ -282,22 +282,16 @@ def host_tail(seconds: float) -> dict:
 
 
 # -- the whole graph with a model bundle --------------------------------------------------------
-def _free_port(kind=None) -> int:
-    with socket.socket(socket.AF_INET, kind or socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def full_graph(frames, fps: float, seconds: float, tmp: Path, overrides: list[str] | None = None) -> dict:
     """A lighter graph for comparison: the shipped stages and sinks less the recorder, fed by frames
     already in memory and paced at ``fps`` (no replay decode, no Kinect noise)."""
     from ..config import instantiate, load_config
     from ..runner import Graph, GraphOptions, GraphRunner
 
-    port = _free_port()
+    port = free_port()
     cfg = load_config(None, [
         f'zenoh.listen=["tcp/127.0.0.1:{port}"]', 'zenoh.model_id="bench"',
-        f'mavlink.url="udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"',
+        f'mavlink.url="udpout:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"',
         f'overlay.out="{tmp / "overlay"}"', 'graph.sinks=["zenoh", "mavlink", "overlay"]',
     ] + list(overrides or []))
     shipped = instantiate(cfg)

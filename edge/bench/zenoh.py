@@ -11,14 +11,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import select
-import socket
 import subprocess
 import sys
 import time
 
 import numpy as np
 
-from . import end_process, parse_size, stats
+from . import end_process, free_port, parse_size, stats
 
 
 def add_arguments(p) -> None:
@@ -27,11 +26,6 @@ def add_arguments(p) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="publish rate (default 30)")
     p.add_argument("--unique", type=int, default=8, help="distinct scene frames rendered (default 8)")
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _line(proc: subprocess.Popen, timeout: float) -> dict:
@@ -69,7 +63,7 @@ def run(args) -> dict:
     if args.frames < 20:
         raise ValueError(f"--frames: at least 20 (the first 10 are warm-up), got {args.frames}")
     frames = make_frames(w, h, args.unique)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     # The receiver is spawned before this process opens zenoh (never fork after zenoh.open).
     recv = subprocess.Popen([sys.executable, "-m", "edge.bench.zenoh_receiver", endpoint], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)

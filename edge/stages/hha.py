@@ -70,13 +70,15 @@ class HhaConfig:
             self.fixed_size()
 
     def fixed_size(self) -> tuple[int, int]:
+        from ..sizes import parse_size
+
         try:
-            w, h = (int(v) for v in self.resolution.lower().split("x"))
-        except ValueError:
-            raise ValueError(f"resolution: expected frame, model or WxH (e.g. 256x212), got {self.resolution!r}") from None
-        if w < 8 or h < 8:
-            raise ValueError(f"resolution: {w}x{h} is too small (at least 8x8)")
-        return w, h
+            return parse_size(self.resolution, "resolution")
+        except ValueError as exc:
+            if "expected WxH" in str(exc):
+                raise ValueError(f"resolution: expected frame, model or WxH (e.g. 256x212), "
+                                 f"got {self.resolution!r}") from None
+            raise
 
     def ranges(self) -> HhaRanges:
         if self.ranges_file:
@@ -136,7 +138,7 @@ class HhaStage:
                 ctx.log.debug("hha: numba kernels ready in %.2f s", hha_numba.warm_up())
 
     def process(self, frame: Frame) -> Frame:
-        depth = frame.depth_clean if frame.depth_clean is not None else frame.depth
+        depth = frame.best_depth
         gravity = frame.gravity if self.cfg.gravity == "frame" else None
         height = frame.camera_height if self.cfg.use_camera_height else None
         flags = set()

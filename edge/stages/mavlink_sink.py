@@ -253,7 +253,7 @@ class MavlinkSink:
         labels = frame.labels if frame.labels is not None else (frame.gt_labels if self.cfg.use_gt_labels else None)
         if labels is None:
             self.ctx.count("no_labels", 1)
-        depth = frame.depth_clean if frame.depth_clean is not None else frame.depth
+        depth = frame.best_depth
         return depth, labels
 
     def _class_ids(self):

@@ -210,7 +210,7 @@ class ZenohPublisherSink:
         if stream == schema.LABELS:
             payload = schema.encode_labels(labels, c.png_level)
         elif stream == schema.MASKED_DEPTH:
-            depth = frame.depth_clean if frame.depth_clean is not None else frame.depth
+            depth = frame.best_depth
             payload = schema.encode_depth_mm(render.masked_depth_mm(depth, labels, (self.leaf,)), c.png_level)
         elif stream == schema.OVERLAY:
             payload = schema.encode_jpeg(render.overlay(frame.rgb, labels, self.table, c.overlay_alpha),
