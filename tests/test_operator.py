@@ -56,3 +56,30 @@ def test_doctor_on_the_default_config_passes_without_an_autopilot():
     assert "WARN mavlink: udpout:127.0.0.1:14550: no heartbeat" in out and "no autopilot is expected" in out
     assert "OK   zenoh: [zenoh] listens on tcp/127.0.0.1:7447: free to bind" in out
     assert "names no endpoint" not in out
+
+
+def test_the_monitor_names_mavlink_enums():
+    from edge.mavlink.monitor import describe
+
+    line = describe({"type": "HEARTBEAT", "src": [1, 196], "fields": {"type": 18, "autopilot": 8, "system_status": 4}})
+    assert line == "1:196 HEARTBEAT ONBOARD_CONTROLLER, INVALID, ACTIVE"
+    line = describe({"type": "DISTANCE_SENSOR", "src": [1, 196], "fields": {"current_distance": 250, "orientation": 0}})
+    assert line == "1:196 DISTANCE_SENSOR 2.50 m ROTATION_NONE"
+
+
+def test_the_ground_station_says_when_the_edge_is_offline():
+    from edge.groundstation.monitor import StreamStats, edge_state
+
+    s = StreamStats()
+    assert edge_state({"labels": s.summary(10.0)}, 1.0) is None  # just started
+    assert edge_state({"labels": s.summary(10.0)}, 5.0) == "no publisher yet (5 s)"
+    s.add(100.0, 1, 20.0)
+    assert edge_state({"labels": s.summary(100.5)}, 60.0) is None
+    assert edge_state({"labels": s.summary(103.0)}, 63.0) == "edge offline: no sample for 3 s"
+
+
+def test_subscribe_prints_no_publisher_while_nothing_arrives():
+    p = arborseg("subscribe", "--connect", "tcp/127.0.0.1:9", "--duration", "3.5", "--interval", "1", timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "no publisher yet (2 s) (connecting to tcp/127.0.0.1:9)" in p.stdout or \
+        "no publisher yet (3 s) (connecting to tcp/127.0.0.1:9)" in p.stdout, p.stdout

@@ -33,7 +33,7 @@ def register(sub) -> None:
 
 
 def main(args) -> int:
-    from ..groundstation.monitor import format_fractions, format_line
+    from ..groundstation.monitor import edge_state, format_fractions, format_line
     from ..zenoh.session import SessionSettings
 
     settings = SessionSettings(mode=args.mode, listen=list(args.listen),
@@ -75,6 +75,9 @@ def main(args) -> int:
             snap = None
             if now >= next_print:
                 snap = station.snapshot()
+                state = edge_state(snap["streams"], now - t0)
+                if state:
+                    print(f"{state} (connecting to {', '.join(settings.connect)})", file=out)
                 for name, s in snap["streams"].items():
                     print(format_line(name, s), file=out)
                 print(format_fractions(snap["class_fractions"]), file=out, flush=True)

@@ -18,6 +18,8 @@ class StreamStats:
     seq_gaps: int = 0
     #: times seq went backwards: the publisher restarted
     seq_resets: int = 0
+    #: when the last sample arrived (None: none yet)
+    last_s: float | None = None
     _times: deque = field(default_factory=deque)
     _latency_ms: deque = field(default_factory=lambda: deque(maxlen=300))
 
@@ -28,6 +30,7 @@ class StreamStats:
         elif self.every_frame and self.last_seq is not None and seq > self.last_seq + 1:
             self.seq_gaps += seq - self.last_seq - 1
         self.last_seq = seq
+        self.last_s = now_s
         self._times.append(now_s)
         self._latency_ms.append(latency_ms)
         self._trim(now_s)
@@ -49,13 +52,28 @@ class StreamStats:
     def summary(self, now_s: float) -> dict:
         return {"received": self.received, "rate_hz": self.rate_hz(now_s), "last_seq": self.last_seq,
                 "seq_gaps": self.seq_gaps, "seq_resets": self.seq_resets, "errors": self.errors,
-                "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99)}
+                "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),
+                "silent_s": None if self.last_s is None else now_s - self.last_s}
 
 
 def format_line(stream: str, s: dict) -> str:
     lat = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.1f}/{s['latency_p99_ms']:.1f}"
     return (f"{stream:<13} {s['rate_hz']:6.1f} Hz  latency p50/p99 {lat:>11} ms  "
             f"received {s['received']}  gaps {s['seq_gaps']}  errors {s['errors']}")
+
+
+#: no sample on any stream for this long: the edge is offline
+OFFLINE_AFTER_S = 2.0
+
+
+def edge_state(streams: dict[str, dict], waited_s: float) -> str | None:
+    """A line when the edge is not publishing: never heard from, or silent for OFFLINE_AFTER_S."""
+    silent = [s["silent_s"] for s in streams.values() if s.get("silent_s") is not None]
+    if not silent:
+        return f"no publisher yet ({waited_s:.0f} s)" if waited_s >= OFFLINE_AFTER_S else None
+    if min(silent) >= OFFLINE_AFTER_S:
+        return f"edge offline: no sample for {min(silent):.0f} s"
+    return None
 
 
 def format_fractions(fractions: dict[str, float] | None) -> str:

@@ -105,6 +105,16 @@ class Monitor:
         return out
 
 
+def enum_name(enum: str, value: int) -> str:
+    """MAVLink's name of an enum value, without the enum's prefix (MAV_TYPE 18 -> ONBOARD_CONTROLLER)."""
+    from pymavlink.dialects.v20 import common
+
+    entry = common.enums.get(enum, {}).get(int(value))
+    if entry is None:
+        return f"{enum} {value}"
+    return entry.name.removeprefix(enum + "_").removeprefix("MAV_SENSOR_")
+
+
 def describe(ev: dict) -> str:
     """One human-readable line (or block) for an event."""
     t, src = ev["type"], "%d:%d" % tuple(ev.get("src", (0, 0)))
@@ -126,9 +136,11 @@ def describe(ev: dict) -> str:
         return (f"{src} leaf grid seq {ev['seq']} {ev['cols']}x{ev['rows']} (# wood, * leaf, . free, ? unknown)\n"
                 + leafgrid.render_ascii(g))
     if t == "HEARTBEAT":
-        return f"{src} HEARTBEAT type {f['type']} autopilot {f['autopilot']} status {f['system_status']}"
+        return (f"{src} HEARTBEAT {enum_name('MAV_TYPE', f['type'])}, {enum_name('MAV_AUTOPILOT', f['autopilot'])}, "
+                f"{enum_name('MAV_STATE', f['system_status'])}")
     if t == "DISTANCE_SENSOR":
-        return f"{src} DISTANCE_SENSOR {f['current_distance'] / 100:.2f} m orientation {f['orientation']}"
+        return (f"{src} DISTANCE_SENSOR {f['current_distance'] / 100:.2f} m "
+                f"{enum_name('MAV_SENSOR_ORIENTATION', f['orientation'])}")
     if t == "TUNNEL":
         return ""  # shown as its LEAF_GRID once complete
     if t == "LEAF_GRID_ERROR":
