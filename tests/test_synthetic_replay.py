@@ -111,3 +111,19 @@ def test_looped_replay_repeats_its_noise_unless_told_otherwise():
     fresh.close()
     np.testing.assert_array_equal(again[0].depth, frames[0].depth)  # the first pass is the same either way
     assert not np.array_equal(np.nan_to_num(again[n].depth), np.nan_to_num(again[0].depth))
+
+
+def test_a_looped_replay_decodes_each_recorded_frame_once():
+    from edge.stages.recorded import RecordedConfig, RecordedSource
+
+    n = len(RecordingReader(DEMO))
+    s = RecordedSource(RecordedConfig(path=str(DEMO), loop=True))
+    s.open(StageContext(name="recorded"))
+    calls = []
+    load = s.reader.load
+    s.reader.load = lambda i: calls.append(i) or load(i)
+    frames = [s.read() for _ in range(2 * n + 3)]
+    assert sorted(calls) == list(range(n))  # the second and third passes come from memory
+    np.testing.assert_array_equal(frames[n + 2].rgb, frames[2].rgb)
+    assert [f.seq for f in frames[n - 1:n + 1]] == [n - 1, n]
+    s.close()

@@ -45,6 +45,8 @@ class RecordedConfig:
 
 #: the nominal frame period a cut timestamp gap is replaced by
 GAP_PERIOD_S = 1 / 30
+#: decoded frames a looped replay keeps (64 MB: about 150 frames at 256x212, 40 at 512x424)
+LOOP_KEEP_BYTES = 64 * 2**20
 
 
 class RecordedSource:
@@ -83,6 +85,8 @@ class RecordedSource:
         self._last_rec = 0
         self._last_due = 0
         self._bad_logged: set[int] = set()
+        self._loaded: dict[int, object] = {}
+        self._loaded_bytes = 0
         self._stop.clear()
         if self._bad_seen:
             ctx.count("bad_frames", self._bad_seen)
@@ -104,7 +108,7 @@ class RecordedSource:
             self._i += 1
             self.index = i
             try:
-                rec = r.load(i)
+                rec = self._loaded.get(i) or self._load(i)
             except Exception as exc:
                 if not self.cfg.skip_bad:
                     raise
@@ -136,6 +140,18 @@ class RecordedSource:
         self._seq += 1
         return out
 
+    def _load(self, i: int):
+        """Frame i decoded; a looped replay keeps what it decoded (up to LOOP_KEEP_BYTES), so later
+        passes do not decode the same PNGs again."""
+        rec = self.reader.load(i)
+        if self.cfg.loop:
+            f = rec.frame
+            size = sum(a.nbytes for a in (f.rgb, f.depth, f.gt_labels, rec.pred) if a is not None)
+            if self._loaded_bytes + size <= LOOP_KEEP_BYTES:
+                self._loaded[i] = rec
+                self._loaded_bytes += size
+        return rec
+
     def _pace(self, t_rec_ns: int) -> None:
         """Sleep until the recorded time of this frame (scaled by speed) has passed since the
         first; a gap longer than max_gap_s or a step back in time (a clock jump, a paused capture)
@@ -160,3 +176,4 @@ class RecordedSource:
 
     def close(self) -> None:
         self.reader = None
+        self._loaded = {}
