@@ -139,10 +139,10 @@ class InferenceStage:
             return
         what = (f"{b.onnx_path}: self-test failed on this CPU ({cpu.describe()}): {100 * result.agreement:.1f} % of "
                 f"the probe's pixels match the bundle's reference, {100 * MIN_AGREEMENT:.0f} % needed")
-        remedy = ("re-export the bundle with weights within +-64 (arborseg requantize BUNDLE --out DIR), "
-                  f"or set {self.ctx.name}.self_test=\"fallback\" to run the graph unfused")
+        remedy = "re-export the bundle with weights within +-64 (arborseg requantize BUNDLE --out DIR)"
         if self.cfg.self_test == "refuse":
-            raise BundleError(f"{what}; {remedy}")
+            raise BundleError(f"{what}; {remedy}, or set {self.ctx.name}.self_test=\"fallback\" to run the graph "
+                              "unfused")
         self.session, self.providers = create_session(b.onnx_path, self.cfg.providers or None, self.cfg.threads,
                                                       self.cfg.spin, optimization="basic")
         unfused = run_probe(b, self.session)
@@ -170,6 +170,9 @@ class InferenceStage:
                                            scale=b.depth.scale)
         out = self.session.run([b.output_name], feeds)[0]
         if b.output_kind == "labels":
+            if out.size and int(out.max()) >= len(self.names):
+                self.ctx.count("labels_out_of_table", 1)  # a class id the table does not have: no labels
+                return None
             labels, conf = out[0].astype(np.uint8), None
         else:
             if not np.isfinite(out).all():
