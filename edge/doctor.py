@@ -459,8 +459,9 @@ def run_checks(config: str | None, overrides: list[str], zenoh: list[str] | None
         raw.get("graph"), dict) else "recorded") in HARDWARE_FREE_SOURCES
     for url in mav_urls:
         c = check_mavlink(str(url), timeout_s)
-        if c.status == FAIL and hardware_free and "no heartbeat" in c.what:
-            # a replay on a desk has no autopilot; the hints still go out, nobody listens
+        if c.status == FAIL and hardware_free and not mavlink and "no heartbeat" in c.what:
+            # a replay on a desk has no autopilot (unless --mavlink asks for one): the hints go out
+            # and nobody listens
             c = Check(WARN, "mavlink", c.what + " (this profile replays a recording: no autopilot is expected)", c.fix)
         checks.append(c)
     if not mav_urls:

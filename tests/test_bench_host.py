@@ -4,6 +4,7 @@ import os
 import subprocess
 
 import numpy as np
+import pytest
 
 from conftest import arborseg
 from edge.bench.host import fixed_work, summary
@@ -29,6 +30,7 @@ def spinner_processes() -> list[str]:
     return [line for line in out.splitlines() if "np.sort(x)" in line]
 
 
+@pytest.mark.slow
 def test_bench_host_json_and_spinners_gone():
     p = arborseg("bench", "host", "--json", "--seconds", "0.6", timeout=60)
     assert p.returncode == 0, p.stderr

@@ -28,6 +28,7 @@ print('OK')
 """
 
 
+@pytest.mark.slow
 def test_import_edge_and_run_help_load_no_torch():
     for argv in (["run", "--help"], ["--help"], ["validate", "--help"]):
         p = subprocess.run([PY, "-c", NO_TORCH, *argv], capture_output=True, text=True, cwd=ROOT, timeout=60)
@@ -35,6 +36,7 @@ def test_import_edge_and_run_help_load_no_torch():
         assert p.stdout.strip().endswith("OK")
 
 
+@pytest.mark.slow
 def test_every_verb_has_help():
     for verb in ("run", "record", "validate", "bench", "demo"):
         p = arborseg(verb, "--help")
@@ -47,6 +49,7 @@ def test_every_verb_has_help():
 REPLAY = ["--set", "graph.source=recorded", "--set", "graph.stages=[]", "--set", 'graph.sinks=["recorder"]']
 
 
+@pytest.mark.slow
 def test_run_json_summary(tmp_path):
     p = arborseg("run", "--json", *REPLAY, "--set", f'recorder.out="{tmp_path / "o"}"', "--set", "graph.mode=sequential")
     assert p.returncode == 0, p.stderr
@@ -87,6 +90,7 @@ def test_sigterm_flushes_the_recorder_and_exits_zero(tmp_path):
     assert leftovers == []
 
 
+@pytest.mark.slow
 def test_failing_stage_exits_nonzero_naming_it(tmp_path):
     bad = tmp_path / "bad"
     p = arborseg("record", "--source", "scene", "--set", "scene.frames=4", "--set", "scene.width=32",
@@ -108,6 +112,7 @@ def test_config_error_exit_status(tmp_path):
     assert p.returncode == 2 and "recorder.bogus: unknown key" in p.stderr
 
 
+@pytest.mark.slow
 def test_bench_pipeline_json():
     """The headline is the shipped graph (synthetic replay, recorder included), not a lighter one."""
     p = arborseg("bench", "pipeline", "--json", "--seconds", "5", "--memory-seconds", "2", "--size", "96x80",

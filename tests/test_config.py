@@ -74,6 +74,7 @@ def test_embedded_default_is_valid():
     assert cfg.spec("hha").config.bundle == cfg.spec("infer").config.bundle == "models/default"
 
 
+@pytest.mark.slow
 def test_validate_cli(tmp_path):
     good = tmp_path / "good.toml"
     good.write_text(GOOD)

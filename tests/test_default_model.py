@@ -22,6 +22,7 @@ BUNDLE = ROOT / "models" / "default"
 FLOOR = 0.80
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (BUNDLE / "model.onnx").exists(), reason="models/default is not in this checkout")
 def test_default_model_on_the_bundled_recording(tmp_path):
     p = arborseg("run", "--json", "--set", "graph.mode=sequential", "--set", 'graph.sinks=["recorder"]',

@@ -139,6 +139,7 @@ def test_udev_rules_give_plugdev_the_cameras():
 
 
 # -- install.sh ------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_staged_install_file_by_file_then_idempotent_then_uninstall(tmp_path):
     bundle = tmp_path / "bundle"
     make_bundle(bundle, depth_channels=0)
@@ -239,6 +240,7 @@ def test_every_profile_whose_kinds_are_registered_validates(tmp_path):
     assert "replay.toml" in validated
 
 
+@pytest.mark.slow
 def test_replay_profile_runs_on_a_recording(tmp_path):
     """The replay profile as shipped, pointed at the demo recording and a real bundle, runs end to end."""
     from conftest import arborseg

@@ -85,6 +85,7 @@ def test_doctor_on_this_machine_reports_libraries_and_no_cameras(tmp_path):
                                         f"{sum(ln.startswith('WARN') for ln in lines)} warnings"
 
 
+@pytest.mark.slow
 def test_doctor_with_a_bad_bundle_fails_and_says_how_to_fix(tmp_path):
     bundle = tmp_path / "model"
     make_bundle(bundle, depth_channels=0)
@@ -104,6 +105,7 @@ def test_doctor_with_a_bad_bundle_fails_and_says_how_to_fix(tmp_path):
     assert status_of(lines, "bundle", f"{bundle}/model.json: not valid JSON") == FAIL
 
 
+@pytest.mark.slow
 def test_doctor_with_a_good_bundle(tmp_path):
     import numpy as np
 
@@ -137,6 +139,7 @@ with zenoh.open(c) as s:
 """
 
 
+@pytest.mark.slow
 def test_doctor_zenoh_reachable_and_unreachable():
     port = free_port()
     peer = subprocess.Popen([PY, "-c", ZENOH_PEER % port], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -169,6 +172,7 @@ while time.monotonic() < end:
 """
 
 
+@pytest.mark.slow
 def test_doctor_mavlink_heartbeat_and_silence():
     port = free_port(socket.SOCK_DGRAM)
     ap = subprocess.Popen([PY, "-c", AUTOPILOT % port], stdout=subprocess.PIPE, text=True)

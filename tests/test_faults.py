@@ -11,6 +11,7 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from edge.recording import RecordingReader
 
@@ -30,6 +31,7 @@ def scene_frame(k, width=32, height=24):
     return src.read()
 
 
+@pytest.mark.slow
 def test_camera_that_dies_then_hangs_is_reopened_and_the_graph_resumes(tmp_path):
     out = tmp_path / "rec"
     p = arborseg("run", "--json", "--set", "graph.source=flaky_scene", "--set", "graph.stages=[]", "--set", "graph.reopen=always",
@@ -50,6 +52,7 @@ def test_camera_that_dies_then_hangs_is_reopened_and_the_graph_resumes(tmp_path)
         assert np.array_equal(frames[k].frame.rgb, scene_frame(k).rgb), k
 
 
+@pytest.mark.slow
 def test_without_reopen_the_same_fault_stops_the_graph(tmp_path):
     p = arborseg("run", "--set", "graph.source=flaky_scene", "--set", "graph.stages=[]", "--set", "graph.reopen=never",
                  "--set", 'graph.sinks=["null"]', "--set", "flaky_scene.frames=30", "--set", "flaky_scene.die_at=[5]",
@@ -58,6 +61,7 @@ def test_without_reopen_the_same_fault_stops_the_graph(tmp_path):
     assert "stage 'flaky_scene' failed: OSError: injected fault: camera died before frame 5" in p.stderr
 
 
+@pytest.mark.slow
 def test_watchdog_pings_stop_during_a_hang_and_resume_after_the_reopen(tmp_path):
     path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -94,6 +98,7 @@ def record_scene(out, frames, size=("32", "24")):
     assert p.returncode == 0, p.stderr
 
 
+@pytest.mark.slow
 def test_corrupt_frames_in_a_recording_are_skipped_counted_and_reported(tmp_path):
     rec = tmp_path / "rec"
     record_scene(rec, 6)
@@ -119,6 +124,7 @@ def test_corrupt_frames_in_a_recording_are_skipped_counted_and_reported(tmp_path
         assert np.array_equal(g, scene_frame(k).rgb), k
 
 
+@pytest.mark.slow
 def test_sigterm_while_recording_at_full_speed_leaves_only_complete_frames(tmp_path):
     for attempt, wait_for in enumerate((3, 12)):
         out = tmp_path / f"rec{attempt}"

@@ -32,6 +32,7 @@ def subscriber(port: int, *args) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow
 def test_zenoh_peer_gone_for_10_s_pipeline_keeps_rate_and_publishing_resumes(tmp_path):
     port = free_port()
     fps, seconds = 20, 17
@@ -77,6 +78,7 @@ labels_from = "gt"
     assert labels["last_seq"] >= fps * 13
 
 
+@pytest.mark.slow
 def test_mavlink_endpoint_gone_heartbeats_resume(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

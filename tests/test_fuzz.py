@@ -151,6 +151,7 @@ def test_fuzzed_overrides_give_config_errors_only(overrides):
 
 @CLI_FUZZ
 @given(configs)
+@pytest.mark.slow
 def test_cli_validate_of_a_fuzzed_config_exits_cleanly(cfg):
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bad.toml"
@@ -234,6 +235,7 @@ def test_fuzzed_bundle_bytes_give_bundle_errors_only(good_bundle, data, raw):
         only(BundleError, load_and_open, b)
 
 
+@pytest.mark.slow
 def test_cli_run_with_a_bad_bundle_exits_2_with_one_line(good_bundle, tmp_path):
     b = copy_bundle(good_bundle, tmp_path)
     (b / "model.onnx").write_bytes(b"\x08\x07garbage")
@@ -290,6 +292,7 @@ recording_paths = st.tuples(st.just("meta.json"), st.sampled_from(META_PATHS)) |
 @example(where=("frames.jsonl:0", ("gravity",)), value=[0, 0, 0], delete=False, skip_bad=False)
 @example(where=("frames.jsonl:0", ("camera_height",)), value="high", delete=False, skip_bad=False)
 @example(where=("frames.jsonl:0", ("t_wall_ns",)), value=float("inf"), delete=False, skip_bad=False)
+@pytest.mark.slow
 def test_fuzzed_recording_json_gives_recording_errors_only(good_recording, where, value, delete, skip_bad):
     file, path = where
     with tempfile.TemporaryDirectory() as d:
@@ -308,6 +311,7 @@ def test_fuzzed_recording_json_gives_recording_errors_only(good_recording, where
 
 @FUZZ
 @given(data=st.data(), raw=st.binary(max_size=80), skip_bad=st.booleans())
+@pytest.mark.slow
 def test_fuzzed_recording_bytes_give_recording_errors_only(good_recording, data, raw, skip_bad):
     with tempfile.TemporaryDirectory() as d:
         r = copy_recording(good_recording, d)

@@ -41,6 +41,7 @@ def body_attrs(dom: str) -> dict[str, str]:
     return dict(re.findall(r'data-([a-z-]+)="([^"]*)"', m.group(1)))
 
 
+@pytest.mark.slow
 def test_live_page_shows_overlay_frames_that_change(tmp_path):
     zport, hport = free_port(), free_port()
     cfg = tmp_path / "pub.toml"

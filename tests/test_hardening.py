@@ -91,6 +91,7 @@ def test_hostile_samples_are_counted_and_the_station_keeps_decoding():
                                          lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4),
                                          max_leaves=20).map(lambda v: json.dumps(v).encode())),
        payload=st.binary(max_size=300))
+@pytest.mark.slow
 def test_fuzzed_samples_never_stop_the_decoder(stream, attachment, payload):
     from edge.groundstation.station import Received
     from edge.zenoh import schema
@@ -132,6 +133,7 @@ def _all_bad(rec):
         png.write_bytes(png.read_bytes()[:30])
 
 
+@pytest.mark.slow
 def test_a_looped_recording_with_no_good_frame_stops_with_an_error(tmp_path):
     rec = tmp_path / "rec"
     record_scene(rec, 4)
@@ -156,6 +158,7 @@ def _jumping_recording(tmp_path):
     return rec
 
 
+@pytest.mark.slow
 def test_a_jump_in_replay_timestamps_is_cut_and_counted(tmp_path):
     rec = _jumping_recording(tmp_path)
     t = time.monotonic()
@@ -168,6 +171,7 @@ def test_a_jump_in_replay_timestamps_is_cut_and_counted(tmp_path):
 
 
 @pytest.mark.parametrize("how", ["duration", "sigterm"])
+@pytest.mark.slow
 def test_duration_and_sigterm_win_within_two_seconds(tmp_path, how):
     rec = tmp_path / "rec"
     record_scene(rec, 6)
@@ -194,6 +198,7 @@ def test_duration_and_sigterm_win_within_two_seconds(tmp_path, how):
 
 
 # -- a failure lets earlier frames through --------------------------------------------------
+@pytest.mark.slow
 def test_a_source_error_lets_the_frames_already_read_reach_the_sinks(tmp_path):
     rec = tmp_path / "rec"
     record_scene(rec, 12)
@@ -224,10 +229,12 @@ def test_a_source_error_lets_the_frames_already_read_reach_the_sinks(tmp_path):
     (["run", "--frames", "-1"], "argument --frames: expected a whole number > 0, got -1"),
     (["run", "--duration", "-5"], "argument --duration: expected a number > 0, got -5"),
 ])
+@pytest.mark.slow
 def test_bad_config_values_are_one_line_errors(args, needle):
     _one_line_error(arborseg(*args), needle)
 
 
+@pytest.mark.slow
 def test_outputs_that_are_files_are_refused_at_start(tmp_path):
     f = tmp_path / "afile"
     f.write_text("x")
@@ -239,6 +246,7 @@ def test_outputs_that_are_files_are_refused_at_start(tmp_path):
     _one_line_error(p, "is a file; overlay.out must be a folder", rc=1)
 
 
+@pytest.mark.slow
 def test_append_onto_a_corrupt_meta_json_names_the_file(tmp_path):
     rec = tmp_path / "rec"
     record_scene(rec, 2)
@@ -337,12 +345,14 @@ def test_saved_files_of_a_restarted_edge_do_not_overwrite_earlier_ones(tmp_path)
     assert sorted(p.name for p in (tmp_path / "labels").iterdir()) == ["000007-1.png", "000007.png"]
 
 
+@pytest.mark.slow
 def test_a_subscriber_that_gets_nothing_says_so():
     p = arborseg("subscribe", "--connect", "tcp/127.0.0.1:9", "--duration", "1", "--json", timeout=60)
     assert p.returncode == 0 and "Traceback" not in p.stderr
     assert "nothing arrived in" in p.stderr and "tcp/127.0.0.1:9" in p.stderr
 
 
+@pytest.mark.slow
 def test_a_tiny_frame_through_hha_is_a_one_line_error(tmp_path):
     from edge.depth.hha import compute_hha
     from edge.frame import FrameError, Intrinsics

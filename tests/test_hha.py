@@ -54,6 +54,7 @@ def test_reference_560x425_with_mask_within_tolerance():
     assert 1.5 < math.degrees(math.acos(res.gravity[1])) < 3.0
 
 
+@pytest.mark.slow
 def test_cli_single_frame_writes_rgb_png_matching_reference(tmp_path):
     out = tmp_path / "hha.png"
     p = arborseg("hha", REF / "nyu_640x480" / "depth.png", "--depth-scale", 10000, "--intrinsics",
@@ -274,6 +275,7 @@ def test_config_graph_with_cleanup_and_hha_validates():
         load_config(text=text + "[cleanup]\nmedian_size = 4\n")
 
 
+@pytest.mark.slow
 def test_cli_batch_over_a_recording_and_bad_arguments(tmp_path):
     out = tmp_path / "out"
     p = arborseg("hha", ROOT / "data" / "demo", "--out", out, "--encoding", "normalized", "--jobs", "2", check=True)

@@ -124,6 +124,7 @@ def test_invalidate_with_zero_minimum_still_rejects_zero_and_negatives():
     assert np.array_equal(np.isnan(out), [[True, True, True, False, False, False, True, True, True]])
 
 
+@pytest.mark.slow
 def test_bench_hha_and_cleanup_report_fields_and_agreement():
     import json
 

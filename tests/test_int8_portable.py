@@ -48,6 +48,7 @@ def test_shipped_weights_cannot_saturate_any_kernel():
     assert meta["self_test"]["file"] == "probe.npz" and (BUNDLE / "probe.npz").is_file()
 
 
+@pytest.mark.slow
 def test_shipped_bundle_fused_kernels_match_the_unfused_graph_on_the_demo_recording():
     """ORT_ENABLE_ALL (what the edge runs) against ORT_DISABLE_ALL (the graph as written) on this CPU."""
     b, inputs = _demo_inputs(BUNDLE)
@@ -233,6 +234,7 @@ def test_a_frame_with_nonfinite_logits_is_dropped_and_counted(tmp_path, frame_fa
     assert counters["nonfinite_output"] == 1
 
 
+@pytest.mark.slow
 def test_requantize_verb_bounds_the_weights_and_writes_a_probe(tmp_path):
     """A full-range QDQ model (quantize_static of the tiny network) -> weights within +-64, a probe that
     passes, labels that agree with the original's unfused graph."""
@@ -297,6 +299,7 @@ def test_cpu_features_name_the_int8_kernel_path(tmp_path, flags, path):
     assert cpu.cpu_flags(arm) == {"fp", "asimd", "neon"} and "NEON" in cpu.int8_kernel_path(cpu.cpu_flags(arm), "aarch64")
 
 
+@pytest.mark.slow
 def test_doctor_names_the_cpu_and_the_self_test():
     p = arborseg("doctor", "--set", 'graph.sinks=["null"]', timeout=120)
     out = p.stdout

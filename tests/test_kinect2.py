@@ -165,6 +165,7 @@ def test_record_kinect2_without_library_fails_fast_with_instructions(tmp_path):
     assert not (tmp_path / "rec").exists() or not any((tmp_path / "rec").glob("rgb/*.png"))
 
 
+@pytest.mark.slow
 def test_kinect2_through_the_runner_with_fake_library(monkeypatch, tmp_path):
     fn = fake_freenect2(frames=4)
     monkeypatch.setitem(sys.modules, "pylibfreenect2", fn)
@@ -189,6 +190,7 @@ def test_kinect2_through_the_runner_with_fake_library(monkeypatch, tmp_path):
         assert f.intrinsics.fx == pytest.approx(365.5)
 
 
+@pytest.mark.slow
 def test_kinect2_device_timestamps_map_to_host_time_across_wrap(monkeypatch):
     import time
 

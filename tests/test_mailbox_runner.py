@@ -142,6 +142,7 @@ def test_stage_exception_stops_graph_and_names_stage(frame_factory, mode):
     assert sink.seqs == list(range(5))
 
 
+@pytest.mark.slow
 def test_stop_request_drains_and_flushes(frame_factory):
     frames = [frame_factory(i % 5) for i in range(10_000)]
     sink = Collect()
@@ -208,6 +209,7 @@ def test_runner_reports_cpu_time_of_each_stage_apart_from_wall_time(frame_factor
     assert st["out"]["cpu_p50_ms"] is not None and st["src"]["cpu_p50_ms"] is None
 
 
+@pytest.mark.slow
 def test_runner_does_not_spin_while_the_graph_drains(frame_factory):
     """Once the source has ended the main thread waits for the stages without burning a core
     (a busy loop there held the GIL and stalled the draining stages)."""

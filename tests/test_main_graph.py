@@ -14,6 +14,7 @@ def _free_port(kind=socket.SOCK_STREAM):
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_the_stats_say_how_many_frames_were_dropped_and_where(tmp_path):
     p = arborseg("run", "--duration", "5", "--set", "synthetic.loop=true",
                  "--set", f'zenoh.listen=["tcp/127.0.0.1:{_free_port()}"]',

@@ -48,6 +48,7 @@ def expected_grid_bytes():
     return g.tobytes()
 
 
+@pytest.mark.slow
 def test_listener_gets_the_hand_computed_hints():
     port = free_port()
     lis = Listener(f"udpin:127.0.0.1:{port}", duration=4.0)
@@ -98,6 +99,7 @@ def test_listener_gets_the_hand_computed_hints():
     assert counters.get("send_errors", 0) == 0 and summ["bad_data"] == {}
 
 
+@pytest.mark.slow
 def test_wood_plus_leaf_and_no_fresh_frames_means_no_obstacle_messages():
     port = free_port()
     lis = Listener(f"udpin:127.0.0.1:{port}", duration=3.5)
@@ -112,6 +114,7 @@ def test_wood_plus_leaf_and_no_fresh_frames_means_no_obstacle_messages():
     assert c.get("obstacle_distance_sent", 0) == 0 and c["stale_skipped"] > 0 and c["heartbeat_sent"] >= 1
 
 
+@pytest.mark.slow
 def test_heartbeat_flows_without_frames():
     port = free_port()
     lis = Listener(f"udpin:127.0.0.1:{port}", duration=2.6)
@@ -124,6 +127,7 @@ def test_heartbeat_flows_without_frames():
     assert not of_type(events, "OBSTACLE_DISTANCE")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signed", [False, True])
 def test_mavproxy_routes_our_stream(tmp_path, signed):
     a, b = free_port(), free_port()
@@ -193,6 +197,7 @@ def keys(tmp_path):
     return right, wrong
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("listener_key, accepted", [("right", True), ("wrong", False), (None, True)])
 def test_signed_stream(keys, listener_key, accepted):
     right, wrong = keys
@@ -216,6 +221,7 @@ def test_signed_stream(keys, listener_key, accepted):
         assert summ["signing"]["bad"] >= sent and summ["bad_data"]
 
 
+@pytest.mark.slow
 def test_unsigned_stream_is_rejected_by_a_signing_listener(keys):
     right, _ = keys
     port = free_port()
@@ -245,6 +251,7 @@ def test_the_key_is_never_logged(keys, caplog):
     assert key.hex() not in text and repr(key) not in text and key.hex()[:16] not in text  # ... never what it is
 
 
+@pytest.mark.slow
 def test_lost_tcp_peer_is_counted_and_reconnected():
     port = free_port(socket.SOCK_STREAM)
     cfg = sink_config(url=f"tcp:127.0.0.1:{port}", reconnect_max_s=0.5)
@@ -332,6 +339,7 @@ def test_config_and_help_stay_light():
     assert "udpin:127.0.0.1:14550" in p.stdout  # the monitor's help shows its loopback default
 
 
+@pytest.mark.slow
 def test_bench_mavlink_json():
     from conftest import arborseg
     import json

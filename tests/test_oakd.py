@@ -289,6 +289,7 @@ def fake_index(frame):
     raise AssertionError("unknown frame")
 
 
+@pytest.mark.slow
 def test_unplug_reconnects_with_backoff_and_counts_the_gap(tmp_path):
     backend = StandInBackend(frames_per_session=(6, 10), absent_polls=2)
     cfg = OakdConfig(fps=30.0, frame_timeout_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.2,
@@ -320,6 +321,7 @@ def test_unplug_reconnects_with_backoff_and_counts_the_gap(tmp_path):
     assert counts.counts["gap_frames"] == round(gap * 30.0 / 1e9) - 1
 
 
+@pytest.mark.slow
 def test_device_that_never_returns_fails_after_reconnect_timeout():
     backend = StandInBackend(frames_per_session=(3,), absent_polls=10**6)
     cfg = OakdConfig(fps=30.0, frame_timeout_s=0.3, backoff_initial_s=0.05, backoff_max_s=0.1, reconnect_timeout_s=0.5)
@@ -349,6 +351,7 @@ def test_live_timestamps_are_host_monotonic(tmp_path):
 
 
 # -- the CLI without a device -----------------------------------------------------------------
+@pytest.mark.slow
 def test_record_oakd_without_device_fails_fast_and_clearly(tmp_path):
     t = time.monotonic()
     p = arborseg("record", "--source", "oakd", "--out", tmp_path / "rec", timeout=10,
@@ -360,6 +363,7 @@ def test_record_oakd_without_device_fails_fast_and_clearly(tmp_path):
     print(f"record --source oakd with no device: exit {p.returncode} after {elapsed:.2f} s")
 
 
+@pytest.mark.slow
 def test_record_replayed_oak_session_and_sigterm_closes_cleanly(tmp_path):
     sess = tmp_path / "long"
     record_session(sess, frames=90, fps=30.0)  # 3 s of replay, paced by depthai

@@ -3,6 +3,8 @@ missing extra, doctor right on the hardware-free default config."""
 import socket
 import subprocess
 
+import pytest
+
 from conftest import PY, ROOT, arborseg
 
 
@@ -19,6 +21,7 @@ def _outputs(tmp_path, run_dir=True):
             "--set", f'recorder.out="{base}/recording"', "--set", f'overlay.out="{base}/overlay"']
 
 
+@pytest.mark.slow
 def test_two_runs_in_a_row_write_fresh_folders_and_a_finite_replay_says_it_ended(tmp_path):
     for _ in range(2):
         p = arborseg("run", "--duration", "30", "--quiet", *_outputs(tmp_path), timeout=120)
@@ -31,6 +34,7 @@ def test_two_runs_in_a_row_write_fresh_folders_and_a_finite_replay_says_it_ended
     assert all(any((r / "overlay").iterdir()) for r in runs)
 
 
+@pytest.mark.slow
 def test_run_out_puts_every_file_sink_under_one_folder(tmp_path):
     out = tmp_path / "flight-3"
     p = arborseg("run", "--frames", "10", "--quiet", "--out", out, *_outputs(tmp_path)[:4], timeout=120)
@@ -49,6 +53,7 @@ def test_a_missing_extra_is_one_line_with_the_install_command(tmp_path):
     assert len(lines) == 1 and "'torch', which is not installed" in lines[0] and "pip install -e '.[train]'" in lines[0]
 
 
+@pytest.mark.slow
 def test_doctor_on_the_default_config_passes_without_an_autopilot():
     p = arborseg("doctor", timeout=120)
     assert p.returncode == 0, p.stdout
@@ -78,6 +83,7 @@ def test_the_ground_station_says_when_the_edge_is_offline():
     assert edge_state({"labels": s.summary(103.0)}, 63.0) == "edge offline: no sample for 3 s"
 
 
+@pytest.mark.slow
 def test_subscribe_prints_no_publisher_while_nothing_arrives():
     p = arborseg("subscribe", "--connect", "tcp/127.0.0.1:9", "--duration", "3.5", "--interval", "1", timeout=60)
     assert p.returncode == 0, p.stderr

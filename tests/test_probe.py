@@ -9,6 +9,7 @@ from conftest import arborseg
 ENV = {"DEPTHAI_LEVEL": "error"}
 
 
+@pytest.mark.slow
 def test_probe_says_no_devices_and_lists_versions():
     from importlib.metadata import version
 
@@ -22,6 +23,7 @@ def test_probe_says_no_devices_and_lists_versions():
     assert "pylibfreenect2                 MISSING" in out and "deploy/build-libfreenect2.sh" in out
 
 
+@pytest.mark.slow
 def test_probe_json_and_require():
     p = arborseg("probe", "--json", timeout=20, env=ENV)
     assert p.returncode == 0
@@ -59,6 +61,7 @@ def test_probe_help_and_import_stay_light():
     assert out.stdout.strip() == "[]", out.stderr
 
 
+@pytest.mark.slow
 def test_camera_configs_validate_without_devices_and_name_the_key():
     p = arborseg("validate", "--set", "graph.source=oakd", "--set", "oakd.fps=0", timeout=20)
     assert p.returncode == 2 and "oakd.fps: expected 0 < fps <= 120, got 0.0" in p.stderr
@@ -69,6 +72,7 @@ def test_camera_configs_validate_without_devices_and_name_the_key():
     assert arborseg("validate", "--set", "graph.source=oakd", timeout=20).returncode == 0
 
 
+@pytest.mark.slow
 def test_bench_cameras_json():
     import importlib.util
 

@@ -120,6 +120,7 @@ with RecordingWriter(sys.argv[1], intr) as w:
 """
 
 
+@pytest.mark.slow
 def test_sigkill_mid_run_leaves_a_readable_recording(tmp_path):
     rec = tmp_path / "r"
     p = subprocess.Popen([PY, "-c", WRITER_SCRIPT, str(rec), str(ROOT / "tests")], stdout=subprocess.PIPE,

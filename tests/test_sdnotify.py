@@ -4,6 +4,8 @@ import subprocess
 import time
 from types import SimpleNamespace
 
+import pytest
+
 from edge.sdnotify import SystemdNotifier
 
 from conftest import PY, ROOT
@@ -52,6 +54,7 @@ def test_no_socket_is_a_no_op():
     assert not n.enabled and not n.ready
 
 
+@pytest.mark.slow
 def test_run_notifies_ready_watchdog_and_stopping(tmp_path):
     sock, path = listen(tmp_path)
     env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="200000")

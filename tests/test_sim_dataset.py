@@ -25,6 +25,7 @@ def egl():
     require_egl()
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_whatever_the_workers(egl, tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     arborseg(*GEN, "--frames", "4", "--out", a, "--workers", "2", check=True, timeout=300)
@@ -42,6 +43,7 @@ def test_same_seed_same_bytes_whatever_the_workers(egl, tmp_path):
     assert meta["intrinsics"]["width"] == 64 and meta["intrinsics"]["fx"] == pytest.approx(365.5 / 8)
 
 
+@pytest.mark.slow
 def test_recording_carries_ground_truth_and_geometry(egl, tmp_path):
     import numpy as np
 
@@ -66,6 +68,7 @@ def _count_frames(root: Path) -> int:
     return sum(len(p.read_bytes().splitlines()) for p in root.glob("*/frames.jsonl"))
 
 
+@pytest.mark.slow
 def test_kill_mid_run_then_rerun_gives_the_complete_set(egl, tmp_path):
     frames = 30
     killed = tmp_path / "killed"
@@ -102,6 +105,7 @@ def test_kill_mid_run_then_rerun_gives_the_complete_set(egl, tmp_path):
     assert json.loads(p.stdout.strip().splitlines()[-1])["frames_rendered"] == 0
 
 
+@pytest.mark.slow
 def test_stats_reports_class_shares_and_species_split(egl, tmp_path):
     arborseg(*GEN, "--frames", "3", "--out", tmp_path, "--workers", "2", check=True, timeout=300)
     p = arborseg("sim", "stats", tmp_path, "--json", check=True)
@@ -115,12 +119,14 @@ def test_stats_reports_class_shares_and_species_split(egl, tmp_path):
     assert "paper Table I" in text and "sassafras" in text
 
 
+@pytest.mark.slow
 def test_unknown_species_lists_available_in_the_cli(tmp_path):
     p = arborseg("sim", "generate", "--species", "baobab", "--out", tmp_path)
     assert p.returncode == 2
     assert "unknown species 'baobab'" in p.stderr and "weeping_willow" in p.stderr and "quaking_aspen" in p.stderr
 
 
+@pytest.mark.slow
 def test_bad_species_file_names_key_in_the_cli(tmp_path):
     from sim_sources import species as species_mod
 
@@ -130,6 +136,7 @@ def test_bad_species_file_names_key_in_the_cli(tmp_path):
     assert p.returncode == 2 and "odd.toml" in p.stderr and "'leaf_scale'" in p.stderr
 
 
+@pytest.mark.slow
 def test_bench_prints_one_json_object(egl):
     p = arborseg("sim", "bench", "--json", "--frames", "3", "--size", "64x53", "--species", "quaking_aspen",
                  check=True, timeout=300)
@@ -149,6 +156,7 @@ def test_sim_help_does_not_import_gl():
     assert "LOADED []" in p.stdout, p.stdout + p.stderr
 
 
+@pytest.mark.slow
 def test_bench_module_speaks_the_edge_bench_protocol(egl):
     import argparse
 

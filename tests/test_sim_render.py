@@ -18,6 +18,7 @@ def renderer():
 
 
 @pytest.mark.parametrize("where", [(4.0, 0.3, 1.4), (2.0, 2.0, 2.2), (1.2, -1.0, 0.8)])
+@pytest.mark.slow
 def test_depth_and_labels_match_an_independent_ray_cast(renderer, where):
     from sim_sources.mesh import leaf_mask, tree_mesh
     from sim_sources.render import Lighting, ground_mesh, merge

@@ -51,6 +51,7 @@ def test_bad_parameter_file_names_the_key(tmp_path):
         load_file(p)
 
 
+@pytest.mark.slow
 def test_user_species_in_json(tmp_path):
     import tomllib
 
@@ -73,6 +74,7 @@ def test_shape_ratio_published_forms():
     assert shape_ratio(7, 1.0) == pytest.approx(0.5)
 
 
+@pytest.mark.slow
 def test_generator_is_deterministic_per_seed():
     sp = load("sassafras")
     a, b, c = generate(sp, 11), generate(sp, 11), generate(sp, 12)
@@ -83,6 +85,7 @@ def test_generator_is_deterministic_per_seed():
     assert a.height != c.height or len(a.stems) != len(c.stems)
 
 
+@pytest.mark.slow
 def test_levels_map_to_classes_and_tree_is_grounded():
     for n in ("quaking_aspen", "black_tupelo"):
         sp = load(n)
@@ -101,6 +104,7 @@ def test_levels_map_to_classes_and_tree_is_grounded():
         assert trunk.radii[0] > trunk.radii[-1]  # taper
 
 
+@pytest.mark.slow
 def test_species_differ_in_structure():
     stats = {n: generate(load(n), 0) for n in SIX}
     leaves = {n: t.leaves.count for n, t in stats.items()}
@@ -116,6 +120,7 @@ def test_species_differ_in_structure():
     assert np.mean([s.points[-1, 2] - s.points[0, 2] for s in aspen]) > 0
 
 
+@pytest.mark.slow
 def test_mesh_labels_and_leaf_mask():
     sp = load("quaking_aspen")
     t = generate(sp, 0)

@@ -68,6 +68,7 @@ def test_reopen_gives_up_after_max_attempts(frame_factory):
         GraphRunner(g).run()
 
 
+@pytest.mark.slow
 def test_stop_interrupts_a_source_stuck_reopening(frame_factory):
     cam = FlakyCamera(frame_factory, [["frame", "die"]])
     src = ReopeningSource(cam, ReopenPolicy(stall_s=0.3, backoff_initial_s=0.05, backoff_max_s=0.2))

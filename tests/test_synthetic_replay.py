@@ -94,6 +94,7 @@ out = "{tmp_path / 'out'}"
     np.testing.assert_array_equal(out.load(0).frame.gt_labels, RecordingReader(DEMO).load(0).frame.gt_labels)
 
 
+@pytest.mark.slow
 def test_looped_replay_repeats_its_noise_unless_told_otherwise():
     from edge.stages.synthetic_replay import SyntheticConfig, SyntheticReplaySource
 

@@ -48,6 +48,7 @@ def ort_labels(sess, feeds):
     return sess.run(["logits"], feeds)[0].argmax(1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["edge_lite", "rgb", "edge_lite_pool2", "edge_lite_fine"])
 def test_export_bundle_and_parity(runs, tmp_path, name):
     arch = RUNS[name][0]
@@ -103,6 +104,7 @@ def test_export_at_deployment_size_runs_at_training_scale(runs, tmp_path):
     assert bad.returncode == 2 and "aspect ratio" in bad.stderr
 
 
+@pytest.mark.slow
 def test_eval_cli_reports_metrics(runs, tmp_path):
     p = arborseg("eval", runs["rgb"], "--json", timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -207,6 +209,7 @@ def test_help_does_not_import_torch():
     assert p.stdout.strip().splitlines()[-1] == "False"
 
 
+@pytest.mark.slow
 def test_fp16_weight_storage_halves_the_file_and_keeps_the_labels(runs, tmp_path):
     full, half = tmp_path / "fp32", tmp_path / "fp16"
     for out, extra in ((full, []), (half, ["--fp16-weights"])):
@@ -276,6 +279,7 @@ def test_int8_bundle_is_smaller_agrees_with_fp32_and_evaluates_in_onnxruntime(ru
     assert bad.returncode == 2 and "int8: quantization costs" in bad.stderr
 
 
+@pytest.mark.slow
 def test_int8_export_keeps_the_fine_head_float32(runs, tmp_path):
     """The fine head's full-resolution convs stay float32 (their QDQ pairs cost more than they
     save); the encoders are INT8 as in the plain model."""

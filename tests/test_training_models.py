@@ -149,6 +149,7 @@ def _one_pixel_twig_iou(fine: bool, steps: int = 40) -> float:
     return float(((pred == 4) & (labels == 4)).sum()) / float(((pred == 4) | (labels == 4)).sum().clamp(min=1))
 
 
+@pytest.mark.slow
 def test_fine_head_starts_as_the_plain_model_and_resolves_one_pixel_twigs():
     """The fine head's last conv starts at zero: a plain edge model's weights loaded into it
     give the same logits. Trained on a 1-px twig the stride-4 output cannot place (its

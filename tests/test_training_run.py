@@ -96,6 +96,7 @@ def test_config_errors_name_the_key(toy, tmp_path):
         config_mod.load(bad)
 
 
+@pytest.mark.slow
 def test_sync_run_writes_run_directory(toy, tmp_path):
     cfg = make(cfg_dict(toy, tmp_path, "sync6", schedule={"epochs": 2}))
     res = Trainer(cfg, progress=False).run()
@@ -147,6 +148,7 @@ def test_async_lr_groups_update_at_their_rates(toy, tmp_path):
     assert measured["rest"] == pytest.approx(1e-1, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_async_run_phases_and_fusion_start(toy, tmp_path):
     cfg = make(cfg_dict(toy, tmp_path, "async", schedule={"mode": "async", "epochs_rgb": 1, "epochs_depth": 1,
                                                           "epochs_fused": 1, "lr_depth": 0.0}))
@@ -223,6 +225,7 @@ def test_ddp_on_cpu_with_gloo_world_size_2(toy, tmp_path):
     assert len(sums) == 2 and sums[0] == sums[1]  # replicas stayed identical
 
 
+@pytest.mark.slow
 def test_step_decay_of_the_learning_rates_by_epoch_and_across_a_resume(toy, tmp_path):
     sched = {"mode": "async", "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 2, "lr_drop_epoch": 1,
              "lr_drop_factor": 0.1, "max_steps_per_epoch": 1}
@@ -238,6 +241,7 @@ def test_step_decay_of_the_learning_rates_by_epoch_and_across_a_resume(toy, tmp_
         make(cfg_dict(toy, tmp_path, "bad", schedule={"lr_drop_factor": 0.0})).validate()
 
 
+@pytest.mark.slow
 def test_ceiling_cli_scores_the_test_split_like_the_pure_function(toy):
     from edge.recording.codec import read_png
     from training.ceiling import ceiling, report
@@ -260,6 +264,7 @@ def test_ceiling_cli_scores_the_test_split_like_the_pure_function(toy):
     assert none.returncode == 2 and "does not exist" in none.stderr
 
 
+@pytest.mark.slow
 def test_init_from_seeds_the_fused_model_and_names_what_does_not_fit(toy, tmp_path):
     from training import models
     from training.train import init_from_file

@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from conftest import arborseg
 
 
+@pytest.mark.slow
 def test_bench_zenoh_json_reports_latency_of_received_frames():
     p = arborseg("bench", "zenoh", "--json", "--size", "64x48", "--frames", "30", "--fps", "60", "--unique", "2",
                  timeout=120, check=True)

@@ -30,6 +30,7 @@ def finish(proc: subprocess.Popen, timeout: float = 30.0) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_label_png_round_trip_is_bit_exact_and_subscriber_may_start_first(tmp_path):
     from edge.zenoh.render import masked_depth_mm
     from edge.zenoh.schema import decode_depth_mm, decode_labels
@@ -72,6 +73,7 @@ def test_label_png_round_trip_is_bit_exact_and_subscriber_may_start_first(tmp_pa
     assert snap["edge_stats"]["model"] == "ground-truth"
 
 
+@pytest.mark.slow
 def test_late_joiner_gets_the_latest_sample_and_info():
     port = free_port()
     n = 7
@@ -98,6 +100,7 @@ def test_late_joiner_gets_the_latest_sample_and_info():
     assert info["palette"][5] == [34, 139, 34]
 
 
+@pytest.mark.slow
 def test_plain_zenoh_client_decodes_labels_and_stats_from_the_documented_schema():
     port = free_port()
     n = 30
@@ -150,6 +153,7 @@ labels_from = "gt"
     return str(cfg)
 
 
+@pytest.mark.slow
 def test_publisher_survives_no_subscriber_and_a_subscriber_killed_and_restarted(tmp_path):
     port = free_port()
     frames, fps = 90, 15  # 6 s of frames
@@ -175,6 +179,7 @@ def test_publisher_survives_no_subscriber_and_a_subscriber_killed_and_restarted(
     assert snap["streams"]["labels"]["last_seq"] > 30  # it joined after the first subscriber died
 
 
+@pytest.mark.slow
 def test_subscriber_reconnects_when_the_publisher_dies_and_returns():
     port = free_port()
     sub = subscribe_proc("--connect", f"tcp/127.0.0.1:{port}", "--duration", 40, "--frames", 1000)

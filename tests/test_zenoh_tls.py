@@ -46,6 +46,7 @@ def summary(proc, timeout=30) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_tls_with_mutual_authentication_delivers_bit_exact_labels(tmp_path):
     from edge.zenoh.schema import decode_labels
 
@@ -74,6 +75,7 @@ def test_tls_with_mutual_authentication_delivers_bit_exact_labels(tmp_path):
     assert missed["streams"]["labels"]["received"] == 0
 
 
+@pytest.mark.slow
 def test_access_control_lets_only_the_ground_station_certificate_subscribe(tmp_path):
     certs = tmp_path / "certs"
     make_certs(certs)
