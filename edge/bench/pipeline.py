@@ -231,8 +231,8 @@ def main_graph(seconds: float, overrides: list[str] | None = None, hog_core: int
             except subprocess.TimeoutExpired:
                 mon.kill()
             reader.join(timeout=10)
-        recorded = sum(1 for _ in open(Path(tmp) / "recording" / "frames.jsonl")) if (
-            Path(tmp) / "recording" / "frames.jsonl").exists() else 0
+        index = Path(tmp) / "recording" / "frames.jsonl"
+        recorded = index.read_bytes().count(b"\n") if index.exists() else 0
     rx = [e for e in (json.loads(x) for x in lines if x.strip().startswith("{")) if e.get("type") == "OBSTACLE_DISTANCE"]
     # the listener's first and last receive times bound the rate; the graph ran `seconds`
     ages = np.asarray([e["age_ms"] for e in rx], dtype=np.float64)
