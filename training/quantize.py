@@ -204,30 +204,26 @@ def probe_images(bundle_dir: str | Path, recording: str | Path, index: int = 0):
     return rgb, depth
 
 
-def write_self_test(bundle_dir: str | Path, rgb, depth) -> dict:
-    """probe.npz and model.json's ``self_test`` entry, with the probe's result on this machine."""
+def write_self_test(bundle_dir: str | Path, rgb, depth, source: str | None = None) -> dict:
+    """probe.npz and model.json's ``self_test`` entry, with the probe's result on this machine
+    (``source``: where the probe input came from, recorded beside it)."""
     import json
 
     from edge import cpu
     from edge.infer.bundle import load_bundle
-    from edge.infer.selftest import run_probe
+    from edge.infer.selftest import make_probe, run_probe
     from edge.infer.session import create_session
 
     b = load_bundle(bundle_dir)
-    entry = _make_probe(b, rgb, depth)
+    entry = make_probe(b, rgb, depth)
     sess, _ = create_session(b.onnx_path, ["CPUExecutionProvider"], threads=1)
-    res = run_probe(b, sess)
-    entry["checked_on"] = {"cpu": cpu.describe(), "label_agreement_fused": res.agreement}
+    entry["checked_on"] = {"cpu": cpu.describe(), "label_agreement_fused": run_probe(b, sess).agreement}
+    if source is not None:
+        entry["probe_source"] = source
     meta = json.loads((b.path / "model.json").read_text())
     meta["self_test"] = entry
     _write_json(b.path / "model.json", meta)
     return entry
-
-
-def _make_probe(bundle, rgb, depth):
-    from edge.infer.selftest import make_probe
-
-    return make_probe(bundle, rgb, depth)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -269,9 +265,5 @@ def requantize_bundle(src: str | Path, out: str | Path, probe_recording: str | P
                          "why": "pmaddubsw on x86 without VNNI saturates 16-bit pair sums beyond +-64 weights"}
     _write_json(out / "model.json", meta)
     rgb, depth = probe_images(out, probe_recording, probe_frame)
-    entry = write_self_test(out, rgb, depth)
-    entry["probe_source"] = f"{probe_recording} frame {probe_frame}"
-    meta = json.loads((out / "model.json").read_text())
-    meta["self_test"]["probe_source"] = entry["probe_source"]
-    _write_json(out / "model.json", meta)
-    return {"weight_range": q["weight_range"], "self_test": meta["self_test"]}
+    entry = write_self_test(out, rgb, depth, source=f"{probe_recording} frame {probe_frame}")
+    return {"weight_range": q["weight_range"], "self_test": entry}
