@@ -334,3 +334,26 @@ def _requantize(args) -> int:
         return _fail(str(exc))
     print(json.dumps(report, indent=1))
     return 0
+
+
+def register_recover(sub) -> None:
+    p = sub.add_parser("recover", help="a trainable torch model from a shipped bundle (for model.init_from)",
+                       description="Rebuild a bundle's network in torch from its ONNX graph (conv weights "
+                                   "dequantized, BatchNorms folded into identities) and write it as a state "
+                                   "file that model.init_from reads: a new model can start from a shipped one "
+                                   "when the run that trained it is gone (training/recover.py). Fine-tune it "
+                                   "with schedule.freeze_bn = true.")
+    p.add_argument("bundle", help="the bundle folder (model.onnx + model.json)")
+    p.add_argument("--out", required=True, help="the state file to write (e.g. /work/runs/init/default.pt)")
+    p.set_defaults(func=_recover)
+
+
+def _recover(args) -> int:
+    from .recover import write_init
+
+    try:
+        report = write_init(args.bundle, args.out)
+    except (ValueError, OSError) as exc:
+        return _fail(str(exc))
+    print(json.dumps(report, indent=1))
+    return 0

@@ -52,6 +52,11 @@ class ModelSection:
     #: edge_lite only: refine the fused stride-4 output to the input's resolution (the stride-2
     #: encoder features and the image as skips; training.models.nets.FineRefinement)
     fine_head: bool = False
+    #: late fusion: the fusion conv's kernel, 3 (the paper's) or 1 (a sixth of the edge model's compute less)
+    fusion_kernel: int = 3
+    #: edge_lite with fine_head: the RGB branch reads the image at this scale (1.0, or 0.5 for a
+    #: quarter of its compute; the full-resolution head keeps the detail)
+    rgb_scale: float = 1.0
     #: a model.pt or a checkpoint whose tensors start the fused (async) or full (sync) model,
     #: e.g. to fine-tune a finished run with a fine head; tensors the file lacks start fresh
     init_from: str = ""
@@ -84,6 +89,9 @@ class ScheduleSection:
     max_steps_per_epoch: int = 0
     #: validate on at most this many test frames per epoch (0 = all)
     val_frames: int = 0
+    #: BatchNorm layers keep their running statistics and train only their affine part: for
+    #: fine-tuning a trained model (e.g. one recovered from a bundle) with small batches
+    freeze_bn: bool = False
 
 
 @dataclass
@@ -119,6 +127,11 @@ class TrainConfig:
             raise ValueError(f"model.depth_pool: expected 1, 2 or 4, got {self.model.depth_pool}")
         if self.model.depth_pool != 1 and self.model.arch != "edge_lite":
             raise ValueError(f"model.depth_pool: only edge_lite's depth branch can be pooled, not {self.model.arch!r}'s")
+        if self.model.fusion_kernel not in (1, 3):
+            raise ValueError(f"model.fusion_kernel: expected 1 or 3, got {self.model.fusion_kernel}")
+        if self.model.rgb_scale not in (1.0, 0.5) or (self.model.rgb_scale != 1.0 and not self.model.fine_head):
+            raise ValueError(f"model.rgb_scale: expected 1.0, or 0.5 with model.fine_head = true; "
+                             f"got {self.model.rgb_scale} (fine_head {str(self.model.fine_head).lower()})")
         if self.model.fine_head and self.model.arch != "edge_lite":
             raise ValueError(f"model.fine_head: only edge_lite has a stride-4 output to refine, not {self.model.arch!r}")
         if self.model.init_from and not Path(self.model.init_from).is_file():
@@ -151,12 +164,37 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
+_TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _check_type(value, default, key: str) -> None:
+    """A value must have its default's type (an int where a float is expected is fine):
+    epochs = "3" or lr = "0.01" is an error naming the key, not a string that fails later."""
+    kind = type(default)
+    if kind not in _TYPE_NAMES:
+        return
+    ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+    if kind is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not ok:
+        raise ValueError(f"{key}: expected {_TYPE_NAMES[kind]}, got {value!r}")
+
+
 def _section(cls, data: dict, name: str, where: str):
-    known = {f.name for f in dataclasses.fields(cls)}
-    for k in data:
-        if k not in known:
-            raise ValueError(f"{where}: {name}.{k}: unknown key; known: {', '.join(sorted(known))}")
-    return cls(**data)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: [{name}]: expected a table of keys, got {data!r}")
+    defaults = cls()
+    for k, v in data.items():
+        if k not in fields:
+            raise ValueError(f"{where}: {name}.{k}: unknown key; known: {', '.join(sorted(fields))}")
+        if "|" in str(fields[k].type):
+            continue  # a union (test_instances: a name or a list) is checked by its section
+        try:
+            _check_type(v, getattr(defaults, k), f"{name}.{k}")
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+    return cls(**{k: (float(v) if isinstance(getattr(defaults, k), float) else v) for k, v in data.items()})
 
 
 def from_dict(d: dict, where: str = "config") -> TrainConfig:

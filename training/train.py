@@ -86,7 +86,8 @@ def source_commit() -> str | None:
 
 def spec_of(cfg: TrainConfig) -> models.ModelSpec:
     return models.ModelSpec(cfg.model.arch, cfg.data.num_classes, cfg.depth_channels, cfg.model.width_mult,
-                            cfg.model.pretrained, cfg.model.depth_pool, cfg.model.fine_head)
+                            cfg.model.pretrained, cfg.model.depth_pool, cfg.model.fine_head,
+                            cfg.model.fusion_kernel, cfg.model.rgb_scale)
 
 
 def phases_of(cfg: TrainConfig) -> list[tuple[str, int]]:
@@ -324,6 +325,10 @@ class Trainer:
         from tqdm import tqdm
 
         net.train()
+        if self.cfg.schedule.freeze_bn:
+            for m in net.modules():
+                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                    m.eval()
         total, steps, seen = 0.0, 0, 0
         dl = self.loader(ds, phase, epoch)
         limit = self.cfg.schedule.max_steps_per_epoch
@@ -438,9 +443,16 @@ def init_from_file(model: torch.nn.Module, path: Path) -> list[str]:
     if extra:
         raise ValueError(f"model.init_from: {path} has {len(extra)} tensors this model lacks "
                          f"({', '.join(extra[:4])}{' ...' if len(extra) > 4 else ''}): another architecture?")
-    for k, v in state.items():
-        if v.shape != own[k].shape:
-            raise ValueError(f"model.init_from: {path}: {k} has shape {tuple(v.shape)}, this model {tuple(own[k].shape)}")
+    for k, v in list(state.items()):
+        if v.shape == own[k].shape:
+            continue
+        if v.ndim == 4 and own[k].shape == (*v.shape[:2], 1, 1):
+            # a kxk conv into a 1x1 slot: the sum over its taps answers a locally constant
+            # input as the kxk did, so a model whose fusion conv shrinks starts close to the old one
+            state[k] = v.sum(dim=(2, 3), keepdim=True)
+            log.info("model.init_from: %s: %dx%d kernel summed into 1x1", k, v.shape[2], v.shape[3])
+            continue
+        raise ValueError(f"model.init_from: {path}: {k} has shape {tuple(v.shape)}, this model {tuple(own[k].shape)}")
     model.load_state_dict(state, strict=False)
     return sorted(set(own) - set(state))
 

@@ -44,6 +44,10 @@ class ModelSpec:
     depth_pool: int = 1
     #: edge_lite: refine the fused stride-4 output to the input's resolution (FineLateFusion)
     fine_head: bool = False
+    #: late fusion: the fusion conv's kernel, 3 (the paper) or 1
+    fusion_kernel: int = 3
+    #: edge_lite: the RGB branch reads the image at this scale (1.0 or 0.5; 0.5 with fine_head)
+    rgb_scale: float = 1.0
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -56,6 +60,14 @@ class ModelSpec:
             raise ValueError(f"depth_pool: only edge_lite's depth branch can be pooled, not {self.arch}'s")
         if self.fine_head and self.arch != "edge_lite":
             raise ValueError(f"fine_head: only edge_lite has a stride-4 output to refine, not {self.arch}")
+        if self.fusion_kernel not in (1, 3):
+            raise ValueError(f"fusion_kernel: expected 1 or 3, got {self.fusion_kernel}")
+        if self.fusion_kernel != 3 and self.arch not in LATE_FUSION:
+            raise ValueError(f"fusion_kernel: {self.arch} has no fusion conv")
+        if self.rgb_scale != 1.0 and not (self.arch == "edge_lite" and self.fine_head and self.rgb_scale == 0.5):
+            raise ValueError(f"rgb_scale: only 0.5, and only for edge_lite with fine_head (its full-resolution "
+                             f"head restores the detail), got {self.rgb_scale} for {self.arch}"
+                             f"{'' if self.fine_head else ' without fine_head'}")
         if self.arch == "rgb_ha" and self.depth_channels != 2:
             raise ValueError(f"depth_channels: rgb_ha reads the 2-channel HA encoding, got {self.depth_channels}")
         if self.arch == "rgb_hha" and self.depth_channels != 3:
@@ -93,8 +105,9 @@ def build(spec: ModelSpec) -> nn.Module:
         return BranchNet(SegNetFeatures(3 + spec.depth_channels, spec.width_mult), spec.num_classes, "rgbd")
     if spec.fine_head:
         return FineLateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes,
-                              stride2_channels=Lite0Encoder.STRIDE2_CHANNELS)
-    return LateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes)
+                              stride2_channels=Lite0Encoder.STRIDE2_CHANNELS, fusion_kernel=spec.fusion_kernel,
+                              rgb_scale=spec.rgb_scale)
+    return LateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes, fusion_kernel=spec.fusion_kernel)
 
 
 def build_single(spec: ModelSpec, which: str) -> BranchNet:

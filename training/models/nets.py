@@ -54,15 +54,30 @@ class BranchNet(nn.Module):
 
 
 class LateFusion(nn.Module):
+    """Two branches, one fusion conv (``fusion_kernel`` 3 as in the paper, or 1: on the edge
+    model's 128 channels at stride 4 the 3x3 is a sixth of the network's compute), the
+    classifier. ``rgb_scale`` < 1 runs the RGB branch on the image average-pooled by 1/scale
+    (a full-resolution head, FineLateFusion, brings the detail back)."""
+
     def __init__(self, rgb_branch: nn.Module, depth_branch: nn.Module, num_classes: int,
-                 fusion_channels: int = 64) -> None:
+                 fusion_channels: int = 64, fusion_kernel: int = 3, rgb_scale: float = 1.0) -> None:
         super().__init__()
+        if fusion_kernel not in (1, 3):
+            raise ValueError(f"fusion_kernel: expected 1 or 3, got {fusion_kernel}")
+        if rgb_scale not in (1.0, 0.5):
+            raise ValueError(f"rgb_scale: expected 1.0 or 0.5, got {rgb_scale}")
         self.rgb_branch = rgb_branch
         self.depth_branch = depth_branch
+        self.rgb_pool = int(round(1 / rgb_scale))
         cin = rgb_branch.out_channels + depth_branch.out_channels
-        self.fusion = nn.Sequential(nn.Conv2d(cin, fusion_channels, 3, padding=1, bias=False),
+        self.fusion = nn.Sequential(nn.Conv2d(cin, fusion_channels, fusion_kernel, padding=fusion_kernel // 2,
+                                              bias=False),
                                     nn.BatchNorm2d(fusion_channels), nn.ReLU(inplace=True))
         self.classifier = nn.Conv2d(fusion_channels, num_classes, 1)
+
+    def rgb_input(self, rgb: torch.Tensor) -> torch.Tensor:
+        """The image the RGB branch reads: pooled when rgb_scale < 1 (ceil_mode keeps odd edges)."""
+        return F.avg_pool2d(rgb, self.rgb_pool, ceil_mode=True) if self.rgb_pool > 1 else rgb
 
     def fused(self, rgb_features: torch.Tensor, depth: torch.Tensor | None) -> torch.Tensor:
         """The fusion conv's output: RGB features concatenated with the depth branch's at their size."""
@@ -72,7 +87,7 @@ class LateFusion(nn.Module):
         return self.fusion(torch.cat([rgb_features, fd], dim=1))
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
-        return _upsample_to(self.classifier(self.fused(self.rgb_branch(rgb), depth)), rgb)
+        return _upsample_to(self.classifier(self.fused(self.rgb_branch(self.rgb_input(rgb)), depth)), rgb)
 
     def lr_groups(self) -> dict[str, list]:
         """The asynchronous schedule's three groups: depth branch, RGB encoder, the rest."""
@@ -124,14 +139,15 @@ class FineLateFusion(LateFusion):
     ``forward_fine`` (Lite0Features)."""
 
     def __init__(self, rgb_branch: nn.Module, depth_branch: nn.Module, num_classes: int,
-                 fusion_channels: int = 64, stride2_channels: int = 16) -> None:
-        super().__init__(rgb_branch, depth_branch, num_classes, fusion_channels)
+                 fusion_channels: int = 64, stride2_channels: int = 16, fusion_kernel: int = 3,
+                 rgb_scale: float = 1.0) -> None:
+        super().__init__(rgb_branch, depth_branch, num_classes, fusion_channels, fusion_kernel, rgb_scale)
         if not hasattr(rgb_branch, "forward_fine"):
             raise ValueError(f"fine head: the RGB branch ({type(rgb_branch).__name__}) has no stride-2 features")
         self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
-        stride2, fr = self.rgb_branch.forward_fine(rgb)
+        stride2, fr = self.rgb_branch.forward_fine(self.rgb_input(rgb))
         fused = self.fused(fr, depth)
         return _upsample_to(self.classifier(fused), rgb) + self.refine(fused, stride2, rgb)
 
