@@ -181,9 +181,9 @@ def test_species_grid_combinations():
         assert r["split"]["train_frames_total"] == 240  # fixed while k varies, as in the paper
     t2 = grid("table2", "smoke", "d", Path("/x"))
     assert len(t2) == 7 * 2 * 2  # 6 paper rows + the edge model, x 6/4 classes x weighted/not
-    t3 = grid("table3", "smoke", "d", Path("/x"), noise="standin_gaussian")
+    t3 = grid("table3", "smoke", "d", Path("/x"), noise="kinect")
     assert {r["_key"]["row"] for r in t3} == {"RGB-HHA", "RGB-HHA-a"} and len(t3) == 8
-    assert all(r["data"]["noise"] == r["data"]["eval_noise"] == "standin_gaussian" for r in t3)
+    assert all(r["data"]["noise"] == r["data"]["eval_noise"] == "kinect" for r in t3)
 
 
 @pytest.mark.slow

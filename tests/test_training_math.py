@@ -128,55 +128,33 @@ def test_scale_crop_pads_with_void_and_color_jitter_bounds():
 
 
 def test_depth_encoders_by_name(small_intrinsics):
-    from training.depth_encoding import CHANNELS, depth_encoder, depth_noise, standin_ha, standin_hha
+    from training.depth_encoding import CHANNELS, depth_encoder, encoder_ranges
 
     depth = np.full((48, 64), 3.0, np.float32)
     depth[:5] = np.nan
-    for name in ("inverse_depth", "standin_hha", "standin_ha"):
+    for name in ("inverse_depth", "hha", "ha"):
         enc = depth_encoder(name)(depth, small_intrinsics, (0, 1, 0), 1.5)
         assert enc.dtype == np.uint8 and enc.shape == (48, 64, CHANNELS[name])
         assert np.all(enc[:5] == 0) and np.all(enc[5:] > 0)  # 0 is reserved for invalid depth
-    hha = standin_hha(depth, small_intrinsics, (0, 1, 0), 1.5)
-    assert np.array_equal(standin_ha(depth, small_intrinsics, (0, 1, 0), 1.5), hha[..., [0, 2]])
-    # a fronto-parallel wall with gravity along +y: normal is horizontal, angle 90 deg -> mid-range
-    assert abs(int(np.median(hha[10:40, 10:50, 2])) - 128) <= 2
-    noisy = depth_noise("standin_gaussian")(depth, small_intrinsics, np.random.default_rng(0))
-    assert np.nanstd(noisy[5:]) > 0 and abs(np.nanmean(noisy[5:]) - 3.0) < 0.01
+    # nearer is brighter in the inverse-depth image
+    near = depth_encoder("inverse_depth")(np.full((4, 4), 1.0, np.float32), small_intrinsics)
+    far = depth_encoder("inverse_depth")(np.full((4, 4), 8.0, np.float32), small_intrinsics)
+    assert int(near[0, 0, 0]) > int(far[0, 0, 0]) > 0
+    assert "depth_max" in encoder_ranges("hha") and encoder_ranges("inverse_depth") == {"depth_m": [0.3, 12.0]}
     with pytest.raises(ValueError, match="data.depth_encoding: unknown"):
         depth_encoder("hsv")
+    with pytest.raises(ValueError, match="data.depth_encoding: unknown encoding 'standin_hha'"):
+        depth_encoder("standin_hha")
 
 
-def test_real_hha_plugs_in_when_present(small_intrinsics):
-    pytest.importorskip("edge.depth.hha")
-    from training.depth_encoding import depth_encoder, encoder_ranges
-
-    depth = np.full((48, 64), 3.0, np.float32)
-    assert depth_encoder("hha")(depth, small_intrinsics, (0, 1, 0), 1.5).shape == (48, 64, 3)
-    assert depth_encoder("ha")(depth, small_intrinsics, (0, 1, 0), 1.5).shape == (48, 64, 2)
-    assert "depth_max" in encoder_ranges("hha")
-
-
-def test_real_kinect_noise_plugs_in_when_present(small_intrinsics):
-    pytest.importorskip("edge.depth.kinect_noise")
+def test_kinect_noise_by_name(small_intrinsics):
     from training.depth_encoding import depth_noise
 
     depth = np.full((48, 64), 3.0, np.float32)
     noisy = depth_noise("kinect")(depth, small_intrinsics, np.random.default_rng(0))
     assert noisy.shape == depth.shape and noisy.dtype == np.float32
     assert not np.array_equal(np.nan_to_num(noisy), depth)
-
-
-def test_missing_plugins_give_clear_errors():
-    import importlib.util
-
-    from training.depth_encoding import depth_encoder, depth_noise
-
-    if importlib.util.find_spec("edge.depth.hha") is None:
-        with pytest.raises(ValueError, match="standin_hha"):
-            depth_encoder("hha")
-    if importlib.util.find_spec("edge.depth.kinect_noise") is None:
-        with pytest.raises(ValueError, match="standin_gaussian"):
-            depth_noise("kinect")
+    assert depth_noise("none") is None
     with pytest.raises(ValueError, match="data.noise: unknown"):
         depth_noise("salt")
 

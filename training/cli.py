@@ -98,21 +98,6 @@ def _train(args) -> int:
     return 0
 
 
-def standin_encodings() -> tuple[dict, str]:
-    """Real HHA / Kinect noise when edge.depth has them, else the stand-ins (recorded in results)."""
-    import importlib.util
-
-    def have(mod: str) -> bool:
-        try:
-            return importlib.util.find_spec(mod) is not None
-        except ImportError:
-            return False
-
-    enc = {} if have("edge.depth.hha") else {"hha": "standin_hha", "ha": "standin_ha"}
-    noise = "kinect" if have("edge.depth.kinect_noise") else "standin_gaussian"
-    return enc, noise
-
-
 def _experiment(args) -> int:
     if not args.experiment:
         return _fail("train experiment: name the experiment: table2, table3 or species")
@@ -130,11 +115,8 @@ def _experiment(args) -> int:
         data = str(out / "toy-data")
         if not Path(data).exists():
             make_toy_dataset(data, species=3, instances=2, frames=3, width=48, height=40)
-    enc, noise = standin_encodings()
-    if enc:
-        print("note: edge.depth.hha is not installed; using the stand-in HHA/HA encodings", file=sys.stderr)
     try:
-        body = run_experiment(args.experiment, args.scale, data, out, args.seed, enc, noise,
+        body = run_experiment(args.experiment, args.scale, data, out, args.seed,
                               progress=not args.no_progress, only=args.only, match=args.match,
                               finished_only=args.finished_only)
     except ValueError as exc:

@@ -35,7 +35,7 @@ class DataSection:
     num_classes: int = 6
     #: depth encoding of the depth input (see training.depth_encoding); "" = the architecture's default
     depth_encoding: str = ""
-    #: noise applied to training depth on the fly: none, kinect, standin_gaussian
+    #: noise applied to training depth on the fly: none or kinect
     noise: str = "none"
     #: noise applied to the evaluation depth (table3 trains and tests on noisy depth)
     eval_noise: str = "none"
@@ -107,7 +107,7 @@ class TrainConfig:
     def depth_encoding(self) -> str:
         if self.data.depth_encoding:
             return self.data.depth_encoding
-        return {"rgb": "", "rgbd_early": "inverse_depth", "rgb_ha": "standin_ha"}.get(self.model.arch, "standin_hha")
+        return {"rgb": "", "rgbd_early": "inverse_depth", "rgb_ha": "ha"}.get(self.model.arch, "hha")
 
     @property
     def depth_channels(self) -> int:

@@ -65,7 +65,7 @@ def _run_cfg(name: str, arch: str, mode: str, classes: int, weighting: str, scal
 
 
 def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, species: list[str] | None = None,
-         encodings: dict | None = None, noise: str = "kinect") -> list[dict]:
+         noise: str = "kinect") -> list[dict]:
     """The run configs of an experiment (each with an extra '_key' describing its cell)."""
     if name not in ("table2", "table3", "species"):
         raise ValueError(f"experiment: unknown {name!r}; choose table2, table3 or species")
@@ -75,9 +75,6 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
     runs = []
 
     def add(cfg: dict, key: dict) -> None:
-        if encodings:  # replace the real HHA/HA by the configured stand-ins (before edge.depth.hha lands)
-            enc = cfg["data"]["depth_encoding"]
-            cfg["data"]["depth_encoding"] = encodings.get(enc, enc)
         cfg["_key"] = key
         runs.append(cfg)
 
@@ -113,7 +110,7 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
 
 
 def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed: int = 0,
-                   encodings: dict | None = None, noise: str = "kinect", progress: bool = True,
+                   noise: str = "kinect", progress: bool = True,
                    only: int = 0, match: str | None = None, finished_only: bool = False) -> dict:
     """Train (unless finished_only) and evaluate every cell; OUT/results.json and .md are
     rewritten after each cell. finished_only: report the cells already trained, train none
@@ -127,7 +124,7 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
     out.mkdir(parents=True, exist_ok=True)
     refs, _ = index_frames(data)
     species = sorted({r.species for r in refs})
-    runs = grid(name, scale_name, data, out, seed, species, encodings, noise)
+    runs = grid(name, scale_name, data, out, seed, species, noise)
     if match:
         import re
 
@@ -158,7 +155,7 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
                        for g, s in rep["groups"].items()}})
         # rewritten after every cell, so a long grid that is stopped still leaves its finished cells
         body = {"experiment": name, "scale": scale_name, "match": match, "scale_settings": SCALES[scale_name],
-                "data": str(data), "seconds": round(time.monotonic() - t0, 1), "encodings": encodings or {},
+                "data": str(data), "seconds": round(time.monotonic() - t0, 1),
                 "cells_done": len(results), "cells": len(runs), "runs": results}
         _write(out, body)
     if finished_only:
