@@ -31,7 +31,33 @@ from .registry import KINDS, resolve
 
 
 class ConfigError(ValueError):
-    """Invalid configuration; the message starts with the key path."""
+    """Invalid configuration; each message starts with its key path. A file with several
+    mistakes raises one ConfigError holding them all (``messages``), one per line."""
+
+    def __init__(self, message: str | list[str]) -> None:
+        self.messages = [message] if isinstance(message, str) else list(message)
+        super().__init__("\n".join(self.messages))
+
+
+class _Errors:
+    """Collects the ConfigErrors of independent checks so a file reports every mistake at once."""
+
+    def __init__(self) -> None:
+        self.messages: list[str] = []
+
+    def attempt(self, fn, *args):
+        try:
+            return fn(*args)
+        except ConfigError as exc:
+            self.messages.extend(exc.messages)
+            return None
+
+    def add(self, message: str) -> None:
+        self.messages.append(message)
+
+    def raise_if_any(self) -> None:
+        if self.messages:
+            raise ConfigError(self.messages)
 
 
 @dataclass
@@ -154,13 +180,18 @@ def build_dataclass(where: str, cls: type, table: dict[str, Any], ignore: tuple[
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
+    errors = _Errors()
     for key, value in table.items():
         if key in ignore:
             continue
         if key not in fields:
             known = ", ".join(sorted(fields)) or "none"
-            raise ConfigError(f"{where}.{key}: unknown key (known keys: {known})")
-        kwargs[key] = _check_type(f"{where}.{key}", value, hints[key])
+            errors.add(f"{where}.{key}: unknown key (known keys: {known})")
+            continue
+        checked = errors.attempt(_check_type, f"{where}.{key}", value, hints[key])
+        if checked is not None or value is None:
+            kwargs[key] = checked
+    errors.raise_if_any()
     try:
         obj = cls(**kwargs)
     except TypeError as exc:
@@ -200,50 +231,35 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where}: not valid TOML: {exc}") from None
     raw = apply_overrides(raw, overrides or [])
+    errors = _Errors()
+    graph = None
     if not isinstance(raw.get("graph", {}), dict):
-        raise ConfigError("graph: expected a table")
-    graph = build_dataclass("graph", GraphConfig, raw.get("graph", {}))
-    if graph.mode not in ("threaded", "sequential"):
-        raise ConfigError(f"graph.mode: expected 'threaded' or 'sequential', got {graph.mode!r}")
-    if graph.policy not in ("auto", "latest", "block"):
-        raise ConfigError(f"graph.policy: expected 'auto', 'latest' or 'block', got {graph.policy!r}")
-    if graph.chain not in ("threads", "one"):
-        raise ConfigError(f"graph.chain: expected 'threads' or 'one', got {graph.chain!r}")
-    if graph.reopen not in ("auto", "always", "never"):
-        raise ConfigError(f"graph.reopen: expected 'auto', 'always' or 'never', got {graph.reopen!r}")
-    if not 0 < graph.stall_s <= 3600:
-        raise ConfigError(f"graph.stall_s: expected (0, 3600] seconds, got {graph.stall_s}")
-    if not 1 <= graph.queue_size <= 1000:
-        raise ConfigError(f"graph.queue_size: expected 1..1000, got {graph.queue_size}")
-    if not 0 < graph.drain_timeout_s <= 3600:
-        raise ConfigError(f"graph.drain_timeout_s: expected (0, 3600] seconds, got {graph.drain_timeout_s}")
-    if graph.max_reopens < 0:
-        raise ConfigError(f"graph.max_reopens: expected >= 0 (0 = never give up), got {graph.max_reopens}")
-    if not graph.sinks:
-        raise ConfigError("graph.sinks: a graph needs at least one sink (\"null\" discards frames)")
+        errors.add("graph: expected a table")
+    else:
+        graph = errors.attempt(build_dataclass, "graph", GraphConfig, raw.get("graph", {}))
+    if graph is not None:
+        for message in _graph_problems(graph):
+            errors.add(message)
     stages: dict[str, StageSpec] = {}
-    used = [graph.source] + graph.stages + graph.sinks
+    used = ([graph.source] + graph.stages + graph.sinks) if graph is not None else []
     names = [k for k in raw if k != "graph"] + [n for n in used if n not in raw]
-    for name in names:
-        table = raw.get(name, {})
-        if not isinstance(table, dict):
-            raise ConfigError(f"{name}: expected a table of stage settings, got {type(table).__name__}")
-        kind = table.get("kind", name)
-        if not isinstance(kind, str):
-            raise ConfigError(f"{name}.kind: expected a string, got {type(kind).__name__} {kind!r}")
-        if kind not in KINDS:
-            raise ConfigError(f"{name}: unknown stage kind {kind!r} (known: {', '.join(sorted(KINDS))})")
-        cls = resolve(kind)
-        cfg = build_dataclass(name, cls.Config, table, ignore=("kind",))
-        stages[name] = StageSpec(name=name, kind=kind, cls=cls, config=cfg)
-    for role, lst in (("source", [graph.source]), ("stage", graph.stages), ("sink", graph.sinks)):
-        for i, n in enumerate(lst):
-            r = getattr(stages[n].cls, "ROLE", None)
-            key = "graph.source" if role == "source" else f"graph.{role}s[{i}]"
-            if r != role:
-                raise ConfigError(f"{key}: '{n}' (kind {stages[n].kind}) is a {r}, not a {role}")
-    if len(set(used)) != len(used):
-        raise ConfigError(f"graph: a stage name is used twice in {used}")
+    for name in dict.fromkeys(names):
+        spec = errors.attempt(_stage_spec, name, raw.get(name, {}))
+        if spec is not None:
+            stages[name] = spec
+    if graph is not None:
+        for role, lst in (("source", [graph.source]), ("stage", graph.stages), ("sink", graph.sinks)):
+            for i, n in enumerate(lst):
+                if n not in stages:
+                    continue  # its own error is already reported
+                r = getattr(stages[n].cls, "ROLE", None)
+                key = "graph.source" if role == "source" else f"graph.{role}s[{i}]"
+                if r != role:
+                    errors.add(f"{key}: '{n}' (kind {stages[n].kind}) is a {r}, not a {role}")
+        if len(set(used)) != len(used):
+            errors.add(f"graph: a stage name is used twice in {used}")
+    # the chain checks read every stage's declarations: only meaningful once each stage is valid
+    errors.raise_if_any()
     check_fields(graph, stages)
     pipeline = PipelineConfig(graph=graph, stages=stages, raw=raw)
     # Cross-stage checks (a model bundle against the encoding stage before it, ...).
@@ -255,6 +271,41 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             except ValueError as exc:
                 raise ConfigError(f"{name}: {exc}") from None
     return pipeline
+
+
+def _graph_problems(graph: GraphConfig) -> list[str]:
+    problems = []
+    if graph.mode not in ("threaded", "sequential"):
+        problems.append(f"graph.mode: expected 'threaded' or 'sequential', got {graph.mode!r}")
+    if graph.policy not in ("auto", "latest", "block"):
+        problems.append(f"graph.policy: expected 'auto', 'latest' or 'block', got {graph.policy!r}")
+    if graph.chain not in ("threads", "one"):
+        problems.append(f"graph.chain: expected 'threads' or 'one', got {graph.chain!r}")
+    if graph.reopen not in ("auto", "always", "never"):
+        problems.append(f"graph.reopen: expected 'auto', 'always' or 'never', got {graph.reopen!r}")
+    if not 0 < graph.stall_s <= 3600:
+        problems.append(f"graph.stall_s: expected (0, 3600] seconds, got {graph.stall_s}")
+    if not 1 <= graph.queue_size <= 1000:
+        problems.append(f"graph.queue_size: expected 1..1000, got {graph.queue_size}")
+    if not 0 < graph.drain_timeout_s <= 3600:
+        problems.append(f"graph.drain_timeout_s: expected (0, 3600] seconds, got {graph.drain_timeout_s}")
+    if graph.max_reopens < 0:
+        problems.append(f"graph.max_reopens: expected >= 0 (0 = never give up), got {graph.max_reopens}")
+    if not graph.sinks:
+        problems.append("graph.sinks: a graph needs at least one sink (\"null\" discards frames)")
+    return problems
+
+
+def _stage_spec(name: str, table: Any) -> StageSpec:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{name}: expected a table of stage settings, got {type(table).__name__}")
+    kind = table.get("kind", name)
+    if not isinstance(kind, str):
+        raise ConfigError(f"{name}.kind: expected a string, got {type(kind).__name__} {kind!r}")
+    if kind not in KINDS:
+        raise ConfigError(f"{name}: unknown stage kind {kind!r} (known: {', '.join(sorted(KINDS))})")
+    cls = resolve(kind)
+    return StageSpec(name=name, kind=kind, cls=cls, config=build_dataclass(name, cls.Config, table, ignore=("kind",)))
 
 
 def _need_text(need) -> str:

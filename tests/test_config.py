@@ -126,3 +126,39 @@ def test_the_declared_fields_of_the_default_graph_chain_up():
     assert cfg.graph.stages == ["cleanup", "hha", "infer"]
     # a replay with ground truth can feed the overlay without a network
     load_config(None, ['graph.stages=[]', 'graph.sinks=["overlay", "recorder"]'])
+
+
+def test_every_mistake_of_a_file_is_reported_at_once(tmp_path):
+    bad = tmp_path / "three.toml"
+    bad.write_text("""
+[graph]
+source = "recorded"
+sinks = ["recorder"]
+queue_size = 0
+
+[recorded]
+path = "data/demo"
+loop = "yes"
+max_gap_s = "soon"
+
+[recorder]
+out = "out/x"
+png_levl = 3
+""")
+    with pytest.raises(ConfigError) as info:
+        load_config(bad)
+    assert len(info.value.messages) == 4, info.value.messages
+    p = arborseg("validate", bad)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 4 and all(line.startswith("arborseg: error: ") for line in lines), p.stderr
+    text = p.stderr
+    assert "graph.queue_size: expected 1..1000, got 0" in text
+    assert "recorded.loop: expected true or false" in text
+    assert "recorded.max_gap_s: expected" in text
+    assert "recorder.png_levl: unknown key" in text
+    # one mistake is still one line
+    one = tmp_path / "one.toml"
+    one.write_text(GOOD.replace('png_level = 3', 'png_level = "3"'))
+    p = arborseg("validate", one)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "copy.png_level" in p.stderr

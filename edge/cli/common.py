@@ -49,7 +49,9 @@ def add_run_args(p) -> None:
 
 
 def error(msg: str) -> None:
-    print(f"arborseg: error: {msg}", file=sys.stderr)
+    """Each line of ``msg`` as its own error line (a config file reports all its mistakes)."""
+    for line in str(msg).splitlines() or [""]:
+        print(f"arborseg: error: {line}", file=sys.stderr)
 
 
 #: top-level module -> the extra of the arborseg distribution that installs it (pyproject.toml)
