@@ -28,7 +28,7 @@ $(VENV)/.stamp-core: pyproject.toml | $(VENV)/bin/python
 
 $(VENV)/.stamp-test: pyproject.toml $(VENV)/.stamp-core
 	$(PIP) install "$(TORCH)"
-	$(PIP) install -e ".[dev,train,sim,oakd]" "$(TORCH)"
+	$(PIP) install -e ".[dev,train,sim,oakd,foxglove,rosbag]" "$(TORCH)"
 	$(PIP) install --no-deps "$(MAVPROXY)"
 	touch $@
 

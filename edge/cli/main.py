@@ -19,6 +19,7 @@ CORE_VERBS = {
     "validate": ("edge.cli.validate_cmd", "check a config file without running it"),
     "bench": ("edge.cli.bench_cmd", "benchmarks: print timing figures (--json for one JSON object)"),
     "demo": ("edge.cli.demo_cmd", "replay the bundled recording through the default graph"),
+    "export-mcap": ("edge.cli.export_mcap_cmd", "export a recording as an MCAP file for Foxglove"),
     "hha": ("edge.cli.hha_cmd", "encode depth PNGs as HHA / HA images (single frame or batch)"),
     "subscribe": ("edge.cli.subscribe_cmd", "ground station: receive what an edge publishes over zenoh"),
     "probe": ("edge.cli.probe_cmd", "list connected cameras, library versions and what is missing"),
