@@ -22,6 +22,7 @@ CORE_VERBS = {
     "export-mcap": ("edge.cli.export_mcap_cmd", "export a recording as an MCAP file for Foxglove"),
     "hha": ("edge.cli.hha_cmd", "encode depth PNGs as HHA / HA images (single frame or batch)"),
     "subscribe": ("edge.cli.subscribe_cmd", "ground station: receive what an edge publishes over zenoh"),
+    "get": ("edge.cli.get_cmd", "ask live edges over zenoh for their info / stats, or list them (--list)"),
     "probe": ("edge.cli.probe_cmd", "list connected cameras, library versions and what is missing"),
     "mavlink": ("edge.cli.mavlink_cmd", "MAVLink tools: monitor the hints a sink sends"),
     "doctor": ("edge.cli.doctor_cmd", "check a deployed box: libraries, cameras, model bundle, zenoh, MAVLink"),

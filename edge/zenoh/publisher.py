@@ -5,7 +5,8 @@ blocks the pipeline: frames go out with congestion control DROP, so a slow or de
 subscriber costs dropped samples, not a stalled graph. A stream nobody subscribes to is
 not encoded; its latest frame is kept and encoded on demand when a late joiner queries.
 A queryable on arborseg/<robot>/<camera>/* answers with the latest sample of each
-stream and with the `info` document (intrinsics, classes, palette).
+stream and with the `info` document (intrinsics, classes, palette); a liveliness token
+on arborseg/<robot>/<camera> says the camera is up.
 """
 from __future__ import annotations
 
@@ -98,6 +99,7 @@ class ZenohPublisherSink:
         self.session = None
         self.publishers: dict[str, object] = {}
         self._queryable = None
+        self._token = None
         self._lock = threading.Lock()
         self._latest = _Latest()
         self._last_overlay_s = -1e9
@@ -120,6 +122,11 @@ class ZenohPublisherSink:
             )
         if c.queryable:
             self._queryable = self.session.declare_queryable(schema.key(c.robot, c.camera, "*"), self._on_query)
+        try:
+            # while the session lives, `arborseg get --list` (or any liveliness query) sees this camera
+            self._token = self.session.liveliness().declare_token(schema.liveliness_key(c.robot, c.camera))
+        except Exception as exc:  # noqa: BLE001 - being listed is a convenience, never a reason not to publish
+            ctx.log.warning("zenoh: no liveliness token for %s: %s", schema.liveliness_key(c.robot, c.camera), exc)
         ctx.log.info("zenoh: publishing %s on %s", ", ".join(c.streams), schema.key(c.robot, c.camera, "*"))
 
     def consume(self, frame: Frame) -> None:
@@ -168,6 +175,8 @@ class ZenohPublisherSink:
         if session is None:
             return
         try:
+            if self._token is not None:
+                self._token.undeclare()
             if self._queryable is not None:
                 self._queryable.undeclare()
             for p in self.publishers.values():
@@ -175,6 +184,7 @@ class ZenohPublisherSink:
         finally:
             self.publishers = {}
             self._queryable = None
+            self._token = None
             session.close()
 
     # -- helpers --------------------------------------------------------------------------

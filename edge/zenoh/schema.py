@@ -49,6 +49,11 @@ def key(robot: str, camera: str, stream: str) -> str:
     return f"{PREFIX}/{robot}/{camera}/{stream}"
 
 
+def liveliness_key(robot: str, camera: str) -> str:
+    """The key of the liveliness token a publishing edge holds: arborseg/<robot>/<camera>."""
+    return f"{PREFIX}/{robot}/{camera}"
+
+
 def stream_of(key_expr: str) -> str:
     """The last chunk of a sample's key: its stream name."""
     return str(key_expr).rsplit("/", 1)[-1]
