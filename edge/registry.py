@@ -14,6 +14,7 @@ KINDS: dict[str, str] = {
     "oakd": "edge.stages.oakd:OakdSource",
     "kinect2": "edge.stages.kinect2:Kinect2Source",
     "flaky_scene": "edge.stages.flaky_scene:FlakySceneSource",
+    "rosbag": "edge.stages.rosbag:RosbagSource",
     # stages
     "infer": "edge.stages.infer:InferenceStage",
     "cleanup": "edge.stages.cleanup:CleanupStage",
