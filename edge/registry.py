@@ -25,6 +25,7 @@ KINDS: dict[str, str] = {
     "zenoh": "edge.zenoh.publisher:ZenohPublisherSink",
     "mavlink": "edge.stages.mavlink_sink:MavlinkSink",
     "overlay": "edge.stages.overlay:OverlaySink",
+    "foxglove": "edge.stages.foxglove_sink:FoxgloveSink",
 }
 
 
