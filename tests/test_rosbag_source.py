@@ -165,6 +165,23 @@ def test_source_loops_and_counts(tmp_path):
     assert counts["unpaired_frames"] == 2 and counts["bad_frames"] == 3
 
 
+def test_realtime_paces_by_header_stamps(tmp_path):
+    import time
+
+    from edge.stage import StageContext
+    from edge.stages.rosbag import RosbagConfig, RosbagSource
+
+    bag = write_bag(tmp_path / "b", PRESETS["oak"], n=4, extras=False)
+    src = RosbagSource(RosbagConfig(path=str(bag), preset="oak", rate="realtime", speed=0.5))
+    src.open(StageContext("rosbag"))
+    t0 = time.monotonic()
+    stamps = [src.read().t_wall_ns for _ in range(4)]
+    elapsed = time.monotonic() - t0
+    src.close()
+    assert src.live and stamps == [T0 + i * PERIOD for i in range(4)]
+    assert 3 * PERIOD / 1e9 / 0.5 * 0.9 <= elapsed < 1.0  # 3 periods at half speed: about 0.2 s
+
+
 def test_missing_extra_names_it(tmp_path, monkeypatch):
     from edge.optional import ExtraMissing
 
