@@ -52,6 +52,6 @@ def main(args) -> int:
         return 2
     for bad in s.bad:
         print(f"arborseg: warning: skipped bad frame: {bad}", file=sys.stderr)
-    print(f"wrote {s.out}: {s.frames} frames, {s.messages} messages, {s.bytes / 1e6:.1f} MB"
+    print(f"wrote {s.out}: {s.frames} frames, {s.messages} messages, {s.size_bytes / 1e6:.1f} MB"
           + (f", {len(s.bad)} bad frames skipped" if s.bad else "") + "\n  topics: " + " ".join(s.topics))
     return 0

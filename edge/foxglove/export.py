@@ -22,7 +22,7 @@ class ExportSummary:
     messages: int = 0
     bad: list[str] = field(default_factory=list)
     topics: list[str] = field(default_factory=list)
-    bytes: int = 0
+    size_bytes: int = 0
 
 
 def export_mcap(recording: str | Path, out: str | Path, settings: ChannelSettings = ChannelSettings(), *,
@@ -81,5 +81,5 @@ def export_mcap(recording: str | Path, out: str | Path, settings: ChannelSetting
         writer.close()
         partial.unlink(missing_ok=True)
         raise
-    summary.bytes = out.stat().st_size
+    summary.size_bytes = out.stat().st_size
     return summary

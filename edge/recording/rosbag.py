@@ -245,7 +245,7 @@ class RosbagReader:
                 else:
                     continue
                 while nxt < len(self.pairs):
-                    _, rn, dn = self.pairs[nxt]
+                    dn = self.pairs[nxt][2]
                     if "rgb" not in pending.get(nxt, {}) or dn not in depth_msgs:
                         break
                     frame = self._frame(r, nxt, pending.pop(nxt)["rgb"], depth_msgs[dn])
