@@ -19,10 +19,12 @@ def register(sub) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="PROTO/HOST:PORT",
                    help="also listen here, so an edge can connect to the station (default: nowhere)")
     p.add_argument("--mode", default="peer", choices=("peer", "client"), help="zenoh mode (default peer)")
-    p.add_argument("--robot", default="robot1", help="robot name in the key (default robot1; * for all)")
-    p.add_argument("--camera", default="cam0", help="camera name in the key (default cam0; * for all)")
-    p.add_argument("--save", metavar="DIR", help="write labels/, overlay/ (PNG) and masked_depth/ under DIR")
-    p.add_argument("--serve", type=int, metavar="PORT", help="serve a live page on http://127.0.0.1:PORT/ (0: any free port)")
+    p.add_argument("--robot", default="robot1", help="robot name in the key (default robot1; '*' for every robot: "
+                   "each robot/camera heard is listed and shown on its own)")
+    p.add_argument("--camera", default="cam0", help="camera name in the key (default cam0; '*' for all)")
+    p.add_argument("--save", metavar="DIR", help="write labels/, overlay/ (PNG) and masked_depth/ under DIR "
+                   "(under DIR/ROBOT/CAMERA/ when --robot or --camera is a wildcard)")
+    p.add_argument("--serve", type=int, metavar="PORT", help="serve the live operator page on http://127.0.0.1:PORT/ (0: any free port)")
     p.add_argument("--zenoh-config", metavar="FILE", default="", help="zenoh JSON5 config (TLS, access control)")
     p.add_argument("--shm", action="store_true", help="allow zenoh shared memory (same-host only)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
@@ -61,7 +63,7 @@ def main(args) -> int:
             from ..groundstation.page import LivePage
 
             try:
-                page = LivePage(args.serve, station.snapshot, station.latest_overlay)
+                page = LivePage(args.serve, station)
             except OSError as exc:
                 print(f"arborseg: error: --serve {args.serve}: {exc.strerror}", file=sys.stderr)
                 return 2
@@ -75,16 +77,20 @@ def main(args) -> int:
             snap = None
             if now >= next_print:
                 snap = station.snapshot()
-                state = edge_state(snap["streams"], now - t0)
-                if state:
-                    print(f"{state} (connecting to {', '.join(settings.connect)})", file=out)
-                for name, s in snap["streams"].items():
-                    print(format_line(name, s), file=out)
-                print(format_fractions(snap["class_fractions"]), file=out, flush=True)
+                several = len(snap["sources"]) > 1
+                for src in snap["sources"] if several else [snap]:
+                    if several:
+                        print(f"-- {src['key']} ({src['state']})", file=out)
+                    state = edge_state(src["streams"], now - t0)
+                    if state:
+                        print(f"{state} (connecting to {', '.join(settings.connect)})", file=out)
+                    for name, s in src["streams"].items():
+                        print(format_line(name, s), file=out)
+                    print(format_fractions(src["class_fractions"]), file=out, flush=True)
                 next_print = now + args.interval
             if args.duration is not None and now - t0 >= args.duration:
                 break
-            if args.frames is not None and station.streams["labels"].received >= args.frames:
+            if args.frames is not None and station.labels_received() >= args.frames:
                 break
             if station.failed is not None:
                 break
@@ -97,7 +103,7 @@ def main(args) -> int:
     snap = station.snapshot()
     if args.json:
         print(json.dumps(snap))
-    if not any(s["received"] for s in snap["streams"].values()):
+    if not any(st["received"] for src in snap["sources"] for st in src["streams"].values()):
         waited = time.monotonic() - t0
         print(f"arborseg: subscribe: nothing arrived in {waited:.0f} s from {', '.join(settings.connect)} "
               f"(robot {args.robot}, camera {args.camera}): is the edge running there, and does its access "

@@ -62,8 +62,10 @@ def format_line(stream: str, s: dict) -> str:
             f"received {s['received']}  gaps {s['seq_gaps']}  errors {s['errors']}")
 
 
-#: no sample on any stream for this long: the edge is offline
-OFFLINE_AFTER_S = 2.0
+#: no sample on any stream for this long: the edge is offline. Labels come with every frame, so an
+#: edge slower than one frame in this time reads offline between its frames; shorter than 2 s so
+#: that a page polling a few times a second shows a lost edge within 2 s.
+OFFLINE_AFTER_S = 1.5
 
 
 def edge_state(streams: dict[str, dict], waited_s: float) -> str | None:

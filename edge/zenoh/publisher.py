@@ -1,4 +1,7 @@
-"""Sink 'zenoh': publishes labels, masked depth, an overlay and stats of every frame.
+"""Sink 'zenoh': publishes labels, masked depth and stats of every frame, and previews.
+
+The previews (overlay, color, depth) go out together, of the same frame, at most
+overlay_hz times a second: they are for a human at the ground station.
 
 Keys are arborseg/<robot>/<camera>/<stream> (docs/zenoh-schema.md). Publishing never
 blocks the pipeline: frames go out with congestion control DROP, so a slow or dead
@@ -30,7 +33,7 @@ LABEL_SOURCES = ("pred", "gt", "pred_or_gt")
 class ZenohConfig(SessionSettings):
     robot: str = "robot1"
     camera: str = "cam0"
-    #: which streams to publish (any of labels, masked_depth, overlay, stats)
+    #: which streams to publish (any of labels, masked_depth, overlay, stats, color, depth)
     streams: list[str] = field(default_factory=lambda: list(schema.STREAMS))
     #: pred = frame.labels (the model's); gt = frame.gt_labels (replay without a model); pred_or_gt = pred if present
     labels_from: str = "pred"
@@ -38,8 +41,9 @@ class ZenohConfig(SessionSettings):
     model_id: str = ""
     #: class table of the label ids (tree6 or tree4)
     classes: str = "tree6"
-    #: overlay JPEGs per second at most (it is for humans and costs bandwidth)
+    #: previews (overlay, color, depth) per second at most (they are for humans and cost bandwidth)
     overlay_hz: float = 5.0
+    #: JPEG quality of overlay and color
     overlay_quality: int = 80
     overlay_alpha: float = 0.5
     stats_period_s: float = 1.0
@@ -102,7 +106,7 @@ class ZenohPublisherSink:
         self._token = None
         self._lock = threading.Lock()
         self._latest = _Latest()
-        self._last_overlay_s = -1e9
+        self._last_preview_s = -1e9
         self._intrinsics: dict | None = None
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -113,7 +117,7 @@ class ZenohPublisherSink:
         c = self.cfg
         self.stats = StatsWindow(c.stats_period_s, model=c.model_id, classes=self.table.id)
         self.session = open_session(c)
-        low = {schema.OVERLAY: zenoh.Priority.DATA_LOW}
+        low = {s: zenoh.Priority.DATA_LOW for s in schema.PREVIEWS}
         for s in c.streams:
             self.publishers[s] = self.session.declare_publisher(
                 schema.key(c.robot, c.camera, s), encoding=zenoh.Encoding(schema.ENCODINGS[s]),
@@ -144,13 +148,12 @@ class ZenohPublisherSink:
                 self._latest = _Latest(frame=frame, labels=labels, model=model,
                                        encoded={k: v for k, v in self._latest.encoded.items() if k == schema.STATS})
             fractions = render.class_fractions(labels, self.table)
-            for s in (schema.LABELS, schema.MASKED_DEPTH, schema.OVERLAY):
-                if s not in self.publishers:
+            preview = now - self._last_preview_s >= 1.0 / c.overlay_hz
+            if preview:
+                self._last_preview_s = now
+            for s in (schema.LABELS, schema.MASKED_DEPTH, *schema.PREVIEWS):
+                if s not in self.publishers or (s in schema.PREVIEWS and not preview):
                     continue
-                if s == schema.OVERLAY:
-                    if now - self._last_overlay_s < 1.0 / c.overlay_hz:
-                        continue
-                    self._last_overlay_s = now
                 if not self._has_subscribers(s):
                     continue  # encoded later, if a late joiner asks
                 payload, att = self._encode(s, frame, labels, model)
@@ -225,6 +228,12 @@ class ZenohPublisherSink:
         elif stream == schema.OVERLAY:
             payload = schema.encode_jpeg(render.overlay(frame.rgb, labels, self.table, c.overlay_alpha),
                                          c.overlay_quality)
+        elif stream == schema.COLOR:
+            if frame.rgb.shape[:2] != labels.shape:
+                raise ValueError(f"color: rgb is {frame.rgb.shape[:2]} but labels are {labels.shape} (HxW must match)")
+            payload = schema.encode_jpeg(frame.rgb, c.overlay_quality)
+        elif stream == schema.DEPTH:
+            payload = schema.encode_depth_mm(render.masked_depth_mm(frame.best_depth, labels, ()), c.png_level)
         else:
             raise ValueError(stream)
         return payload, self._attachment(stream, frame, model)

@@ -20,7 +20,10 @@ SCHEMA_VERSION = 1
 PREFIX = "arborseg"
 
 LABELS, MASKED_DEPTH, OVERLAY, STATS = "labels", "masked_depth", "overlay", "stats"
-STREAMS = (LABELS, MASKED_DEPTH, OVERLAY, STATS)
+COLOR, DEPTH = "color", "depth"
+STREAMS = (LABELS, MASKED_DEPTH, OVERLAY, STATS, COLOR, DEPTH)
+#: streams sent together at the preview rate (overlay_hz), all of the same frame
+PREVIEWS = (OVERLAY, COLOR, DEPTH)
 INFO = "info"
 
 #: zenoh encoding string of each stream ("mime;schema")
@@ -29,6 +32,8 @@ ENCODINGS = {
     MASKED_DEPTH: "image/png;arborseg.depth.u16.mm",
     OVERLAY: "image/jpeg",
     STATS: "application/json;arborseg.stats",
+    COLOR: "image/jpeg;arborseg.color",
+    DEPTH: "image/png;arborseg.depth.u16.mm",
     INFO: "application/json;arborseg.info",
 }
 
@@ -57,6 +62,14 @@ def liveliness_key(robot: str, camera: str) -> str:
 def stream_of(key_expr: str) -> str:
     """The last chunk of a sample's key: its stream name."""
     return str(key_expr).rsplit("/", 1)[-1]
+
+
+def parse_key(key_expr: str) -> tuple[str, str, str]:
+    """(robot, camera, stream) of a sample's key arborseg/<robot>/<camera>/<stream>."""
+    parts = str(key_expr).split("/")
+    if len(parts) != 4 or parts[0] != PREFIX or not all(_CHUNK.match(c) for c in parts[1:]):
+        raise SchemaError(f"{str(key_expr)[:200]!r}: expected a key {PREFIX}/<robot>/<camera>/<stream>")
+    return parts[1], parts[2], parts[3]
 
 
 @dataclass(frozen=True)
