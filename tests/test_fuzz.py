@@ -46,12 +46,15 @@ def within(limit_s, fn, *args):
 
 
 def only(errors, fn, *args):
-    """fn(*args) may succeed or raise one of errors with a non-empty one-line message."""
+    """fn(*args) may succeed or raise one of errors with non-empty one-line messages (a config
+    error may hold several, one per mistake of the file)."""
     try:
         return within(LIMIT_S, fn, *args)
     except errors as exc:
-        msg = str(exc)
-        assert msg and "\n" not in msg.strip(), repr(msg)
+        messages = getattr(exc, "messages", None) or [str(exc)]
+        assert str(exc) == "\n".join(messages)
+        for msg in messages:
+            assert msg and "\n" not in msg.strip(), repr(msg)
         return None
 
 
