@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
+import threading
 
 from .common import positive_float
 
@@ -58,8 +60,12 @@ def monitor(args) -> int:
     print(f"listening on {args.url}" + (" (signed only)" if key and not args.allow_unsigned else ""),
           file=sys.stderr, flush=True)
     status_every = args.status if args.status is not None or args.json else 2.0
+    # Ctrl-C and SIGTERM end the loop between two messages, so the last line is whole and the
+    # summary follows it
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        for ev in mon.events(args.duration, status_every_s=status_every):
+        for ev in mon.events(args.duration, status_every_s=status_every, stop=stop):
             if args.json:
                 if ev["type"] == "STATUS" or not args.status_only:
                     print(json.dumps(ev), flush=True)
@@ -69,9 +75,9 @@ def monitor(args) -> int:
                 line = describe(ev)
                 if line:
                     print(line, flush=True)
-    except KeyboardInterrupt:
-        pass
     finally:
+        for s, h in old.items():
+            signal.signal(s, h)
         summary = mon.summary()
         mon.close()
     if args.json:

@@ -67,15 +67,16 @@ class Monitor:
             self.conn = None
 
     def events(self, duration_s: float | None = None, poll_s: float = 0.2,
-               status_every_s: float | None = None) -> Iterator[dict]:
-        """Events until duration_s has passed (forever if None); every wait is at most poll_s.
+               status_every_s: float | None = None, stop=None) -> Iterator[dict]:
+        """Events until duration_s has passed (forever if None) or ``stop`` (a threading.Event)
+        is set; every wait is at most poll_s.
 
         With status_every_s, a STATUS event (LinkStats.snapshot) comes that often, also while
         nothing arrives: a silent link is what the status is for."""
         start = time.monotonic()
         end = None if duration_s is None else start + duration_s
         next_status = None if status_every_s is None else start + status_every_s
-        while end is None or time.monotonic() < end:
+        while (end is None or time.monotonic() < end) and not (stop is not None and stop.is_set()):
             now = time.monotonic()
             limit = [poll_s] + [t - now for t in (end, next_status) if t is not None]
             msg = self.conn.recv_match(blocking=True, timeout=max(0.0, min(limit)))
