@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except ModuleNotFoundError as exc:
-        from .common import missing_module_hint
+        from ..optional import missing_module_hint
 
         print(f"arborseg: error: {args.verb}: {missing_module_hint(exc)}", file=sys.stderr)
         return 2
