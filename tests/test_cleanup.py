@@ -4,7 +4,7 @@ import pytest
 
 from edge.depth.cleanup import (CleanupConfig, clean_depth, fill_small_holes, invalidate, median_filter,
                                 register_depth, remove_flying_pixels)
-from edge.depth.cleanup_baseline import clean_depth_baseline
+from edge.depth.reference.cleanup import clean_depth_baseline
 from edge.frame import FrameError, Intrinsics
 
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, arborseg
-from edge.depth.gravity import gravity_from_normals, gravity_from_normals_reference
+from edge.depth.gravity import gravity_from_normals
+from edge.depth.reference.gravity import gravity_from_normals_reference
 from edge.depth.hha import HhaRanges, compute_hha, estimate_gravity, hha
 from edge.frame import Frame, FrameError, Intrinsics
 from edge.synthetic import Cylinder, camera_pose, gravity_in_camera, render
@@ -142,7 +143,7 @@ def test_fast_gravity_matches_the_plain_reference_scheme():
 
 
 def test_fast_path_matches_straightforward_baseline():
-    from edge.depth.hha_baseline import hha_gupta_baseline
+    from edge.depth.reference.hha import hha_gupta_baseline
 
     intr = small_intr(128, 96)
     pose = camera_pose(3.5, 1.1, 1.4, pitch=math.radians(12))

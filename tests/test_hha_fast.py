@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from edge.depth import hha_float32 as F
-from edge.depth.hha import compute_hha, estimate_gravity, geometry, hha, round_half_away_u8
+from edge.depth.hha import compute_hha, estimate_gravity, hha
+from edge.depth.hha_float64 import geometry, round_half_away_u8
 from edge.frame import Intrinsics
 from edge.synthetic import camera_pose, gravity_in_camera, render
 

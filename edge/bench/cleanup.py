@@ -1,7 +1,7 @@
 """`arborseg bench cleanup`: depth cleanup (default CleanupConfig) on noisy analytic-scene depth.
 
 The baseline is the same steps written straightforwardly with numpy neighbour shifts
-(edge.depth.cleanup_baseline), measured in the same run. Wall and thread-CPU medians.
+(edge.depth.reference.cleanup), measured in the same run. Wall and thread-CPU medians.
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ def run(args) -> dict:
     import cv2
 
     from ..depth.cleanup import CleanupConfig, clean_depth
-    from ..depth.cleanup_baseline import clean_depth_baseline
+    from ..depth.reference.cleanup import clean_depth_baseline
 
     cv2.setNumThreads(1)
     w, h = parse_size(args.size)

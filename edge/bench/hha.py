@@ -12,7 +12,7 @@ Measured in the same process, on the same frames (wall and thread-CPU medians):
   exact float64 path for comparison;
 - normalized_estimated: the float32 path estimating gravity itself (subsampled grid);
 - baseline_gupta_full / baseline_given: the straightforward implementation
-  (edge.depth.hha_baseline), for the ratios.
+  (edge.depth.reference.hha), for the ratios.
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def run(args) -> dict:
 
     from ..depth import hha_numba
     from ..depth.hha import hha
-    from ..depth.hha_baseline import hha_gupta_baseline
+    from ..depth.reference.hha import hha_gupta_baseline
 
     cv2.setNumThreads(1)
     w, h = parse_size(args.size)
@@ -100,5 +100,5 @@ def run(args) -> dict:
         note="median_ms: gupta encoding incl. gravity estimation (exact path, compiled kernels when backend is "
              "numba, reused workspace); *_numpy: the numpy/cv2 fallback; *_cpu_median_ms: this thread's "
              "CPU time; baseline = straightforward box-filter implementation of the reference "
-             "(edge.depth.hha_baseline), same frames, same run",
+             "(edge.depth.reference.hha), same frames, same run",
     )

@@ -2,11 +2,11 @@
 
 Imported only on first use (edge.depth.hha_numba imports it inside a function), never by
 ``import edge`` or ``arborseg run --help``: importing numba costs time and the companion
-computer may not have it; the numpy/cv2 code in normals.py, gravity.py and hha.py stays the
-fallback and the test oracle.
+computer may not have it; the numpy/cv2 code in normals.py, gravity.py and hha_float64.py
+stays the fallback and the test oracle.
 
 What is computed is exactly what the numpy path computes (see normals.py for the
-window-local plane fit, gravity.py for the 45/15 degree scheme, hha.py for the encoding);
+window-local plane fit, gravity.py for the 45/15 degree scheme, hha_float64.py for the encoding);
 only the summation order differs, by ~1e-15 relative. The reference tolerates far more: a
 1e-11 relative change of the fitted planes or a 1e-9 change of g changes no pixel of either
 reference frame (measured), so the uint8 output is the numpy path's.
@@ -17,16 +17,19 @@ reference frame (measured), so the uint8 output is the numpy path's.
   int64, so they are exact; a column or window whose count drops to 0 has its float sums
   reset to exactly 0, so an empty window gives the NaN normal as the reference's zero sums do
   (no float residue of an emptied running sum can fake a normal).
+- The 3x3 solve of a partly empty window is normals.adjugate_solve itself, compiled here on
+  int64 moments. numba's on-disk cache (cache=True) tracks only this file: after editing that
+  function, delete edge/depth/__pycache__/*.nbi / *.nbc so the kernels are compiled again.
 - Collinear samples (a singular normal matrix: integer determinant 0) give no normal, as
   normals._singular_windows does.
 - Gravity: one fused pass over the compacted unit normals (dot with g -> floor/wall class ->
   the six weighted outer-product sums, no 6 x K temporaries) fixes the normals far from the
-  thresholds and flags the rest; the iterations re-classify only those (hha_numba drives the
-  band scheme of gravity.py). Only that reduction may be reassociated (fastmath "reassoc")
+  thresholds and flags the rest; the iterations re-classify only those (edge.depth.gravity.iterate
+  drives them through hha_numba.CompiledBands). Only that reduction may be reassociated (fastmath "reassoc")
   so it vectorises; the eigen-solve of the 3x3 matrix stays in numpy.
 - Angle and encoding: the 7x7 fit writes the clamped cosines row by row; numpy's (SIMD)
   arccos follows; one pass writes the three uint8 channels with MATLAB rounding (half away
-  from zero, saturate, NaN -> 0) as :func:`edge.depth.hha.round_half_away_u8`.
+  from zero, saturate, NaN -> 0) as :func:`edge.depth.hha_float64.round_half_away_u8`.
 """
 from __future__ import annotations
 
@@ -35,7 +38,10 @@ import math
 import numpy as np
 from numba import njit
 
+from .normals import adjugate_solve
+
 _OPTS = dict(cache=True, nogil=True, error_model="numpy")
+_adjugate_solve = njit(**_OPTS)(adjugate_solve)
 
 
 @njit(**_OPTS)
@@ -157,28 +163,13 @@ def _fit_row(r, radius, v0, v1, m0, m1, m2, filled, u_c, v_r, fx, fy, gamma_scal
             be = 0.0
             ga = 0.0
         else:
-            # cofactors of [[sxx, sxy, sx], [sxy, syy, sy], [sx, sy, n0]] in int64 (exact)
-            i00 = syy * n0 - sy * sy
-            i01 = sx * sy - sxy * n0
-            i02 = sxy * sy - syy * sx
-            i11 = sxx * n0 - sx * sx
-            i12 = sxy * sx - sxx * sy
-            i22 = sxx * syy - sxy * sxy
-            if sxx * i00 + sxy * i01 + sx * i02 == 0:
+            # int64 moments: the cofactors and the determinant are exact
+            al, be, ga, det = _adjugate_solve(sxx, sxy, sx, syy, sy, n0, ta, tb, t0)
+            if det == 0:
                 # collinear samples: no normal (normals._singular_windows)
                 al = 0.0
                 be = 0.0
                 ga = 0.0
-            else:
-                c00 = float(i00)
-                c01 = float(i01)
-                c02 = float(i02)
-                c11 = float(i11)
-                c12 = float(i12)
-                c22 = float(i22)
-                al = c00 * ta + c01 * tb + c02 * t0
-                be = c01 * ta + c11 * tb + c12 * t0
-                ga = c02 * ta + c12 * tb + c22 * t0
             # n . P = Z * gamma at the centre: flip where gamma < 0; a centre without depth
             # (the origin) keeps the reference's sign(n_z) rule.
             if filled[r, c]:
@@ -204,9 +195,10 @@ def _fit_state(w, radius):
 
 
 @njit(**_OPTS)
-def gravity_normals(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, nx, ny, nz):
-    """Unit normals of every non-empty (2R+1)^2 window, compacted into nx, ny, nz (length >= H*W).
-    Returns their count K."""
+def _fit_rows(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, g, cos_out, nx, ny, nz, cosines):
+    """The (2R+1)^2 plane fit of every pixel, row by row; per row either the clamped cosines
+    with g into cos_out (``cosines``) or the unit normals of the non-empty windows appended
+    to nx, ny, nz. Returns the number of normals appended."""
     h, w = inv.shape
     v0, v1, m0, m1, m2, pad = _fit_state(w, radius)
     a_row = np.empty(w)
@@ -219,18 +211,76 @@ def gravity_normals(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, n
         if r < 0:
             continue
         _fit_row(r, radius, v0, v1, m0, m1, m2, filled, u_c, v_r, fx, fy, gamma_scale, a_row, b_row, c_row)
-        for c in range(w):
-            a = a_row[c]
-            b = b_row[c]
-            cc = c_row[c]
-            norm2 = (a * a + b * b) + cc * cc
-            if norm2 > 0.0:
-                inv_norm = 1.0 / math.sqrt(norm2)
-                nx[k] = a * inv_norm
-                ny[k] = b * inv_norm
-                nz[k] = cc * inv_norm
-                k += 1
+        if cosines:
+            _row_cosines(a_row, b_row, c_row, g, cos_out[r])
+        else:
+            k = _row_unit_normals(a_row, b_row, c_row, nx, ny, nz, k)
     return k
+
+
+@njit(**_OPTS)
+def _row_unit_normals(a_row, b_row, c_row, nx, ny, nz, k):
+    for c in range(a_row.shape[0]):
+        a = a_row[c]
+        b = b_row[c]
+        cc = c_row[c]
+        norm2 = (a * a + b * b) + cc * cc
+        if norm2 > 0.0:
+            inv_norm = 1.0 / math.sqrt(norm2)
+            nx[k] = a * inv_norm
+            ny[k] = b * inv_norm
+            nz[k] = cc * inv_norm
+            k += 1
+    return k
+
+
+@njit(**_OPTS)
+def _row_cosines(a_row, b_row, c_row, g, cos_row):
+    g0, g1, g2 = g[0], g[1], g[2]
+    for c in range(a_row.shape[0]):
+        a = a_row[c]
+        b = b_row[c]
+        cc = c_row[c]
+        cos = (a * g0 + b * g1) + cc * g2
+        norm = math.sqrt((a * a + b * b) + cc * cc)
+        cos = cos / norm  # 0/0 = NaN for an empty window
+        if not (cos >= -1.0):  # MATLAB max(-1, NaN) = -1 -> 180 degrees
+            cos = -1.0
+        elif cos > 1.0:
+            cos = 1.0
+        cos_row[c] = cos
+
+
+@njit(**_OPTS)
+def gravity_normals(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, nx, ny, nz):
+    """Unit normals of every non-empty (2R+1)^2 window, compacted into nx, ny, nz (length >= H*W).
+    Returns their count K."""
+    return _fit_rows(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, np.zeros(3), np.empty((1, 1)),
+                     nx, ny, nz, False)
+
+
+@njit(inline="always")
+def _normal_and_abs_cos(nx, ny, nz, i, g0, g1, g2):
+    """Normal i and |n . g|."""
+    x = nx[i]
+    y = ny[i]
+    z = nz[i]
+    return x, y, z, abs(x * g0 + y * g1 + z * g2)
+
+
+@njit(inline="always")
+def _add_outer(sums, wt, x, y, z):
+    """sums + wt * (xx, xy, xz, yy, yz, zz): the six distinct entries of wt n n^T."""
+    sxx, sxy, sxz, syy, syz, szz = sums
+    wx = wt * x
+    wy = wt * y
+    return (sxx + wx * x, sxy + wx * y, sxz + wx * z, syy + wy * y, syz + wy * z, szz + (wt * z) * z)
+
+
+@njit(inline="always")
+def _store6(sums, out):
+    for j in range(6):
+        out[j] = sums[j]
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
@@ -239,37 +289,17 @@ def gravity_split(nx, ny, nz, k, g, cos_t, sin_t, band, fixed, near_flag):
     sums, walls minus floors, over the normals whose class cannot change while the estimate
     stays within ``band`` of g (| |g . n| - threshold | > band). The others (candidates) get
     near_flag 1, for :func:`gravity_candidates`; returns their number."""
-    sxx = 0.0
-    sxy = 0.0
-    sxz = 0.0
-    syy = 0.0
-    syz = 0.0
-    szz = 0.0
+    sums = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     g0, g1, g2 = g[0], g[1], g[2]
     m = 0
     for i in range(k):
-        x = nx[i]
-        y = ny[i]
-        z = nz[i]
-        s = abs(x * g0 + y * g1 + z * g2)
+        x, y, z, s = _normal_and_abs_cos(nx, ny, nz, i, g0, g1, g2)
         near = abs(s - cos_t) <= band or abs(s - sin_t) <= band
         wt = 0.0 if near else (1.0 if s < sin_t else 0.0) - (1.0 if s > cos_t else 0.0)
         m += near
         near_flag[i] = near
-        wx = wt * x
-        wy = wt * y
-        sxx += wx * x
-        sxy += wx * y
-        sxz += wx * z
-        syy += wy * y
-        syz += wy * z
-        szz += (wt * z) * z
-    fixed[0] = sxx
-    fixed[1] = sxy
-    fixed[2] = sxz
-    fixed[3] = syy
-    fixed[4] = syz
-    fixed[5] = szz
+        sums = _add_outer(sums, wt, x, y, z)
+    _store6(sums, fixed)
     return m
 
 
@@ -290,35 +320,16 @@ def gravity_candidates(nx, ny, nz, k, near_flag, cx, cy, cz):
 def gravity_candidate_pass(cx, cy, cz, m, g, cos_t, sin_t, cls, acc):
     """Classify the m candidates against g (+1 wall, -1 floor, 0 neither) into cls and sum
     their weighted outer products into acc[:6]. Returns how many changed class."""
-    sxx = 0.0
-    sxy = 0.0
-    sxz = 0.0
-    syy = 0.0
-    syz = 0.0
-    szz = 0.0
+    sums = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     g0, g1, g2 = g[0], g[1], g[2]
     changed = 0
     for i in range(m):
-        x = cx[i]
-        y = cy[i]
-        z = cz[i]
-        s = abs(x * g0 + y * g1 + z * g2)
+        x, y, z, s = _normal_and_abs_cos(cx, cy, cz, i, g0, g1, g2)
         c = np.int8(1) if s < sin_t else (np.int8(-1) if s > cos_t else np.int8(0))
         changed += c != cls[i]
         cls[i] = c
-        wt = float(c)
-        sxx += wt * x * x
-        sxy += wt * x * y
-        sxz += wt * x * z
-        syy += wt * y * y
-        syz += wt * y * z
-        szz += wt * z * z
-    acc[0] = sxx
-    acc[1] = sxy
-    acc[2] = sxz
-    acc[3] = syy
-    acc[4] = syz
-    acc[5] = szz
+        sums = _add_outer(sums, float(c), x, y, z)
+    _store6(sums, acc)
     return changed
 
 
@@ -340,35 +351,13 @@ def angle_cosines(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, g, 
     """cos_out = cosine of the angle between the (2R+1)^2 plane-fit normal and g, clamped to
     [-1, 1]; -1 (180 degrees) where the window is empty. numpy's arccos follows (SIMD,
     several times faster than a scalar acos here, and the numpy path's own function)."""
-    h, w = inv.shape
-    v0, v1, m0, m1, m2, pad = _fit_state(w, radius)
-    a_row = np.empty(w)
-    b_row = np.empty(w)
-    c_row = np.empty(w)
-    g0, g1, g2 = g[0], g[1], g[2]
-    for r in range(-radius, h):  # from the all-zero window of row -R - 1
-        _vertical_step(inv, valid, r, radius, v0[pad:pad + w], v1[pad:pad + w], m0[pad:pad + w],
-                       m1[pad:pad + w], m2[pad:pad + w])
-        if r < 0:
-            continue
-        _fit_row(r, radius, v0, v1, m0, m1, m2, filled, u_c, v_r, fx, fy, gamma_scale, a_row, b_row, c_row)
-        for c in range(w):
-            a = a_row[c]
-            b = b_row[c]
-            cc = c_row[c]
-            cos = (a * g0 + b * g1) + cc * g2
-            norm = math.sqrt((a * a + b * b) + cc * cc)
-            cos = cos / norm  # 0/0 = NaN for an empty window
-            if not (cos >= -1.0):  # MATLAB max(-1, NaN) = -1 -> 180 degrees
-                cos = -1.0
-            elif cos > 1.0:
-                cos = 1.0
-            cos_out[r, c] = cos
+    none = np.empty(0)
+    _fit_rows(inv, valid, filled, u_c, v_r, fx, fy, radius, gamma_scale, g, cos_out, none, none, none, True)
 
 
 @njit(**_OPTS)
 def _z_cm(d):
-    """Camera depth in cm, 0 where the depth is invalid (as hha._normals_input)."""
+    """Camera depth in cm, 0 where the depth is invalid (as hha_float64._normals_input)."""
     return d * 100.0 if (d > 0.0 and d < np.inf) else 0.0
 
 

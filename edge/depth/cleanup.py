@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from ..frame import FrameError, Intrinsics
+from .shared import check_depth_array
 
 MEDIAN_SIZES = (0, 3, 5, 7)
 
@@ -51,10 +52,7 @@ class CleanupConfig:
 
 
 def _check(depth_m, where: str = "depth") -> np.ndarray:
-    if not isinstance(depth_m, np.ndarray) or depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
-        desc = f"{depth_m.dtype} array of shape {depth_m.shape}" if isinstance(depth_m, np.ndarray) else type(depth_m).__name__
-        raise FrameError(f"{where}: expected float32 HxW metres, got {desc}")
-    return depth_m.astype(np.float32, copy=False)
+    return check_depth_array(depth_m, where).astype(np.float32, copy=False)
 
 
 def invalidate(depth_m: np.ndarray, min_m: float, max_m: float) -> np.ndarray:

@@ -36,8 +36,9 @@ import cv2
 import numpy as np
 
 from ..frame import Intrinsics
-from .gravity import check_support, gravity_from_normals, rotation_to_gravity
-from .normals import local_plane_fit
+from .gravity import estimate_from_normals, require_count, rotation_to_gravity
+from .normals import camera_normals, clamped_arccos, local_plane_fit, pixel_rays, unit_normals
+from .shared import ANGLE_RADIUS, GRAVITY_RADIUS, HhaRanges, floor_or_fallback
 
 #: pixels of the full grid per gravity-grid step: about one per 160 pixels of width, at most 4
 #: (so the subsampled grid keeps >= ~160 columns and the 21x21 footprint >= 5 samples across)
@@ -54,30 +55,15 @@ def _inverse_depth(depth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return cv2.bitwise_and(inv, inv, mask=np.ascontiguousarray(valid, bool).view(np.uint8))
 
 
-def _pixel_rays(intr: Intrinsics):
-    u = ((np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx).astype(np.float32)
-    v = ((np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy).astype(np.float32)
-    return u, v
-
-
-def _camera_normals(alpha, beta, gamma, intr: Intrinsics, u, v):
-    """Local fit -> camera-frame normal (a, b, c) of the plane aX + bY + cZ = 1 (not normalised)."""
-    a = alpha * np.float32(intr.fx)
-    b = beta * np.float32(intr.fy)
-    c = gamma - a * u[None, :]
-    c -= b * v[:, None]
-    return a, b, c
-
-
 def angle_deg_f32(depth_m: np.ndarray, valid: np.ndarray, filled: np.ndarray, intr: Intrinsics,
-                  g: np.ndarray, radius: int = 3, degrees: bool = True) -> np.ndarray:
+                  g: np.ndarray, radius: int = ANGLE_RADIUS, degrees: bool = True) -> np.ndarray:
     """Degrees between the 7x7 plane-fit normal and gravity g; 180 where the window is empty.
     (Radians with degrees=False: the encoder folds the conversion into its scale.)
 
     depth_m: float32 metres (used where ``valid``); filled: bool, where the (filled) depth is
     positive; the normal is oriented away from the camera as the reference does.
     """
-    u, v = _pixel_rays(intr)
+    u, v = pixel_rays(intr, np.float32)
     alpha, beta, gamma = local_plane_fit(_inverse_depth(depth_m, valid), valid, radius, filled,
                                          u, v, intr.fx, intr.fy)
     gx, gy, gz = (float(x) for x in g)
@@ -87,17 +73,11 @@ def angle_deg_f32(depth_m: np.ndarray, valid: np.ndarray, filled: np.ndarray, in
     dot = alpha * (fx * (np.float32(gx) - u * np.float32(gz)))[None, :]
     dot += beta * (fy * (np.float32(gy) - v * np.float32(gz)))[:, None]
     dot += gamma * np.float32(gz)
-    a = alpha * fx
-    b = beta * fy
-    c = gamma - a * u[None, :]
-    c -= b * v[:, None]
+    a, b, c = camera_normals(alpha, beta, gamma, intr.fx, intr.fy, u, v)
     norm = cv2.magnitude(cv2.magnitude(a, b), c)  # |n| in two passes
     with np.errstate(divide="ignore", invalid="ignore"):
         cos = np.divide(dot, norm, out=dot)
-    # an empty window has n = 0 -> NaN; fmax maps it to -1 -> 180 degrees (MATLAB max(-1, NaN) = -1)
-    np.fmax(cos, np.float32(-1.0), out=cos)
-    np.fmin(cos, np.float32(1.0), out=cos)
-    np.arccos(cos, out=cos)
+    clamped_arccos(cos)  # an empty window has n = 0 -> NaN -> 180 degrees
     if degrees:
         cos *= np.float32(180.0 / math.pi)
     return cos
@@ -108,10 +88,8 @@ def height_cm_f32(depth_m: np.ndarray, intr: Intrinsics, g: np.ndarray, camera_h
     """Height in cm: above the ground when camera_height (m) is given, else above the lowest point
     (with the reference's -90/-130 cm virtual floor). NaN where the depth is NaN (the caller
     zeroes invalid pixels). Returns (height, floor_cm or None)."""
-    from .hha import FLOOR_FALLBACK_CM
-
     r = rotation_to_gravity(g)
-    u, v = _pixel_rays(intr)
+    u, v = pixel_rays(intr, np.float32)
     # h = -(R^T P)_y = -Z * (R01*u + R11*v + R21), in cm
     factor = (np.float32(-100.0 * r[0, 1]) * u)[None, :] + \
         (np.float32(-100.0 * r[1, 1]) * v + np.float32(-100.0 * r[2, 1]))[:, None]
@@ -121,15 +99,13 @@ def height_cm_f32(depth_m: np.ndarray, intr: Intrinsics, g: np.ndarray, camera_h
         return height, None
     # the reference's lowest point counts pixels without depth as the camera centre (h = 0)
     low = float(np.fmin.reduce(height, axis=None, initial=np.inf, where=filled))
-    floor = min(low, 0.0) if not filled.all() else low
-    if floor > FLOOR_FALLBACK_CM[0]:
-        floor = FLOOR_FALLBACK_CM[1]
+    floor = floor_or_fallback(min(low, 0.0) if not filled.all() else low)
     height -= np.float32(floor)
     return height, floor
 
 
 def gravity_normals_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics,
-                        stride: int, radius: int = 10) -> np.ndarray:
+                        stride: int, radius: int = GRAVITY_RADIUS) -> np.ndarray:
     """Unit normals (3 x K, float64) of plane fits with a (2*radius+1)-pixel footprint on a
     grid subsampled by ``stride``: the fit uses every ``stride``-th sample of the footprint."""
     sub_r = max(1, round(radius / stride))
@@ -138,33 +114,20 @@ def gravity_normals_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics
     h, w = d.shape
     # the subsampled grid's pixel (i, j) is the full grid's (stride*i, stride*j)
     sub = Intrinsics(intr.fx / stride, intr.fy / stride, intr.cx / stride, intr.cy / stride, w, h)
-    u, v = _pixel_rays(sub)
+    u, v = pixel_rays(sub, np.float32)
     alpha, beta, gamma = local_plane_fit(_inverse_depth(d, ok), ok, sub_r, np.ascontiguousarray(d > 0),
                                          u, v, sub.fx, sub.fy)
-    a, b, c = _camera_normals(alpha, beta, gamma, sub, u, v)
-    norm2 = a * a
-    norm2 += b * b
-    norm2 += c * c
-    keep = norm2 > 0
-    inv_norm = 1.0 / np.sqrt(norm2[keep].astype(np.float64))
-    return np.stack([a[keep] * inv_norm, b[keep] * inv_norm, c[keep] * inv_norm])
+    return unit_normals(*camera_normals(alpha, beta, gamma, sub.fx, sub.fy, u, v))
 
 
 def estimate_gravity_f32(depth_m: np.ndarray, valid: np.ndarray, intr: Intrinsics, min_normals: int,
                          stride: int | None = None) -> np.ndarray:
-    from .gravity import GravityEstimateError
-
     stride = gravity_stride(intr.width) if stride is None else int(stride)
-    n_valid = int(np.count_nonzero(valid))
-    if n_valid < min_normals:  # as the exact path: too sparse to trust any plane fit
-        raise GravityEstimateError(f"gravity: only {n_valid} valid depth pixels (need {min_normals})")
-    n = gravity_normals_f32(depth_m, valid, intr, stride)
+    # as the exact path: too sparse to trust any plane fit
+    require_count(int(np.count_nonzero(valid)), min_normals, "valid depth pixels")
     # each subsampled normal stands for stride^2 pixels of the full grid
-    if n.shape[1] * stride * stride < min_normals:
-        raise GravityEstimateError(f"gravity: only about {n.shape[1] * stride * stride} normals (need {min_normals})")
-    g = gravity_from_normals(n)
-    check_support(n, g)
-    return g
+    return estimate_from_normals(gravity_normals_f32(depth_m, valid, intr, stride), min_normals,
+                                 represented=stride * stride)
 
 
 def scale_u8(x: np.ndarray, lo: float, hi: float, invert: bool = False, unit: float = 1.0) -> np.ndarray:
@@ -180,3 +143,28 @@ def scale_u8(x: np.ndarray, lo: float, hi: float, invert: bool = False, unit: fl
         scale, offset = k * unit, 1.0 - k * lo
     out = cv2.addWeighted(x, scale, x, 0.0, offset, dtype=cv2.CV_8U)
     return cv2.max(out, 1)
+
+
+def encode(depth_m: np.ndarray, intrinsics: Intrinsics, encoding: str, gravity: np.ndarray | None,
+           camera_height: float | None, ranges: HhaRanges, missing: np.ndarray | None, min_gravity_normals: int,
+           workspace=None):
+    """``normalized`` or ``ha`` of checked inputs -> (image, or None when no pixel has depth;
+    gravity; estimated). No work that the given inputs make unnecessary (no 21x21 normals when
+    gravity is given, no height at all for ``ha``)."""
+    d = depth_m.astype(np.float32, copy=False)
+    filled = (d > 0) & (d < np.inf)  # NaN compares false
+    if not filled.any():
+        return None, gravity, False
+    valid = filled if missing is None else filled & ~missing
+    g = gravity
+    if g is None:
+        g = estimate_gravity_f32(d, valid, intrinsics, min_gravity_normals)
+    planes = [scale_u8(d, ranges.depth_min, ranges.depth_max, invert=True)]
+    if encoding == "normalized":
+        height, _ = height_cm_f32(d, intrinsics, g, camera_height, filled)
+        planes.append(scale_u8(height, ranges.height_min, ranges.height_max, unit=0.01))
+    angle_rad = angle_deg_f32(d, valid, filled, intrinsics, g, degrees=False)
+    planes.append(scale_u8(angle_rad, ranges.angle_min, ranges.angle_max, unit=180.0 / math.pi))
+    img = cv2.merge(planes)
+    img = cv2.bitwise_and(img, img, mask=valid.view(np.uint8))  # 0 = invalid depth
+    return img, g, gravity is None

@@ -1,7 +1,7 @@
 """The exact ``gupta`` HHA with compiled kernels (edge.depth._kernels, numba), and the choice
 between them and the numpy/cv2 path.
 
-Same numbers as the numpy path of edge.depth.hha (bit-identical uint8 on the reference
+Same numbers as the numpy path, edge.depth.hha_float64 (bit-identical uint8 on the reference
 frames; gravity equal to ~1e-13), several times faster on one thread. numba is imported on
 the first call that needs it, never at import time: ``import edge`` and ``arborseg run
 --help`` stay light, and a machine without numba runs the numpy path.
@@ -18,14 +18,12 @@ import time
 import numpy as np
 
 from ..frame import Intrinsics
-from .gravity import (DOWN, ITERATIONS, STAGES_DEG, GravityEstimateError, GravityUnsupported, _update, check_support,
-                      rotation_to_gravity)
-
-from .hha import ANGLE_RADIUS, FLOOR_FALLBACK_CM, GRAVITY_RADIUS
+from .gravity import GravityUnsupported, estimate_from_normals, require_count, rotation_to_gravity
+from .normals import pixel_rays
+from .shared import ANGLE_RADIUS, FLOOR_FALLBACK_CM, GRAVITY_RADIUS, HhaRanges
 
 BACKENDS = ("auto", "numba", "numpy")
-#: how far g may move before the normals are classified again (see gravity_from_compact_normals)
-GRAVITY_BAND = 0.03
+#: the candidate band is classified exactly in float64 here; this margin covers |n| = 1 +- rounding
 BAND_MARGIN = 1e-9
 NO_NUMBA_ENV = "ARBORSEG_NO_NUMBA"
 
@@ -113,8 +111,7 @@ class _Prepared:
         m = np.ascontiguousarray(missing, bool) if use_missing else np.zeros((1, 1), bool)
         n_valid, n_filled = K.prepare(self.depth_m, m, use_missing, self.inv, self.valid, self.filled)
         self.n_valid, self.n_filled = int(n_valid), int(n_filled)
-        self.u_c = (np.arange(w, dtype=np.float64) - intr.cx) / intr.fx
-        self.v_r = (np.arange(h, dtype=np.float64) - intr.cy) / intr.fy
+        self.u_c, self.v_r = pixel_rays(intr)
         self.fx, self.fy = float(intr.fx), float(intr.fy)
 
     def fit_args(self, radius: int):
@@ -123,56 +120,44 @@ class _Prepared:
 
 
 def _estimate(p: _Prepared, min_normals: int) -> np.ndarray:
-    if p.n_valid < min_normals:
-        raise GravityEstimateError(f"gravity: only {p.n_valid} valid depth pixels (need {min_normals})")
+    require_count(p.n_valid, min_normals, "valid depth pixels")
     K = _kernels()
     n = p.inv.size
     nx, ny, nz = (p.ws.get(name, (n,)) for name in ("nx", "ny", "nz"))
     k = int(K.gravity_normals(*p.fit_args(GRAVITY_RADIUS), nx, ny, nz))
-    if k < min_normals:
-        raise GravityEstimateError(f"gravity: only {k} normals (need {min_normals})")
-    g = gravity_from_compact_normals(nx, ny, nz, k, workspace=p.ws)
-    check_support(np.stack([nx[:k], ny[:k], nz[:k]]), g)
-    return g
+    return estimate_from_normals(np.stack([nx[:k], ny[:k], nz[:k]]), min_normals,
+                                 classifier=CompiledBands(nx, ny, nz, k, p.ws))
 
 
-def gravity_from_compact_normals(nx: np.ndarray, ny: np.ndarray, nz: np.ndarray, k: int,
-                                 start=DOWN, band: float = GRAVITY_BAND,
-                                 workspace: Workspace | None = None) -> np.ndarray:
-    """The reference's 45-then-15 degree scheme over the first k unit normals (nx, ny, nz).
+class CompiledBands:
+    """The two passes of edge.depth.gravity.iterate on the compiled kernels, over the first k
+    unit normals (nx, ny, nz): a fused full pass sums every normal whose class cannot change
+    while g stays within the band and compacts the others (candidates); the candidate pass
+    re-classifies only those."""
 
-    As edge.depth.gravity.gravity_from_normals: a full (compiled) pass sums every normal whose
-    class cannot change while g stays within ``band`` of the g it was classified for, and
-    keeps the others as candidates; each iteration re-classifies only the candidates, and a
-    new full pass runs when g has moved further than the band. An iteration in which no
-    candidate changed class would reproduce the previous g, so the stage ends there."""
-    K = _kernels()
-    ws = workspace or Workspace()
-    g = np.array(start, np.float64)
-    near = ws.get("near", (k,), np.uint8)
-    fixed = np.zeros(6)
-    acc = np.zeros(6)
-    # classified exactly in float64 here; the margin covers |n| = 1 +- rounding
-    test_band = band + BAND_MARGIN
-    for t in STAGES_DEG:
-        cos_t, sin_t = math.cos(math.radians(t)), math.sin(math.radians(t))
-        g_ref = None
-        m = 0
-        for _ in range(ITERATIONS):
-            fresh = g_ref is None or float(np.linalg.norm(g - g_ref)) > band
-            if fresh:
-                g_ref = g.copy()
-                m = int(K.gravity_split(nx, ny, nz, k, g_ref, cos_t, sin_t, test_band, fixed, near))
-                cx, cy, cz = (ws.get(name, (m,)) for name in ("cand_x", "cand_y", "cand_z"))
-                K.gravity_candidates(nx, ny, nz, k, near, cx, cy, cz)
-                cls = ws.get("cand_class", (m,), np.int8)
-                cls[:] = 2  # no class yet
-            changed = K.gravity_candidate_pass(cx, cy, cz, m, g, cos_t, sin_t, cls, acc)
-            if not changed and not fresh:
-                break  # same classes -> same A -> same g for the rest of this stage
-            xx, xy, xz, yy, yz, zz = fixed + acc
-            g = _update(g, np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))
-    return g
+    def __init__(self, nx: np.ndarray, ny: np.ndarray, nz: np.ndarray, k: int, workspace: Workspace) -> None:
+        self.K = _kernels()
+        self.nx, self.ny, self.nz, self.k, self.ws = nx, ny, nz, k, workspace
+        self.near = workspace.get("near", (k,), np.uint8)
+        self.fixed = np.zeros(6)
+        self.acc = np.zeros(6)
+
+    def classify_all(self, g_ref, cos_t, sin_t, band):
+        K, ws = self.K, self.ws
+        m = int(K.gravity_split(self.nx, self.ny, self.nz, self.k, g_ref, cos_t, sin_t, band + BAND_MARGIN,
+                                self.fixed, self.near))
+        self.m = m
+        self.cand = tuple(ws.get(name, (m,)) for name in ("cand_x", "cand_y", "cand_z"))
+        K.gravity_candidates(self.nx, self.ny, self.nz, self.k, self.near, *self.cand)
+        self.cls = ws.get("cand_class", (m,), np.int8)
+        self.cls[:] = 2  # no class yet
+
+    def reclassify(self, g, cos_t, sin_t):
+        return bool(self.K.gravity_candidate_pass(*self.cand, self.m, g, cos_t, sin_t, self.cls, self.acc))
+
+    def matrix(self):
+        xx, xy, xz, yy, yz, zz = self.fixed + self.acc
+        return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
 
 
 def estimate_gravity(depth_m: np.ndarray, intr: Intrinsics, missing: np.ndarray | None,
@@ -181,22 +166,23 @@ def estimate_gravity(depth_m: np.ndarray, intr: Intrinsics, missing: np.ndarray 
     return _estimate(_Prepared(depth_m, intr, missing, workspace or Workspace()), min_normals)
 
 
-def gupta_image(depth_m: np.ndarray, intr: Intrinsics, gravity: np.ndarray | None,
-                camera_height: float | None, missing: np.ndarray | None, min_normals: int,
-                workspace: Workspace | None = None):
-    """HHA uint8 (HxWx3, R disparity, G height, B angle) with the reference's constants.
+def encode(depth_m: np.ndarray, intrinsics: Intrinsics, encoding: str, gravity: np.ndarray | None,
+           camera_height: float | None, ranges: HhaRanges | None, missing: np.ndarray | None,
+           min_gravity_normals: int, workspace: Workspace | None = None):
+    """``gupta`` (HxWx3 uint8, R disparity, G height, B angle, the reference's constants) of
+    checked inputs -> (image, or None when no pixel has depth; gravity; estimated).
 
-    depth_m: float64 metres, checked; gravity: unit vector or None (estimated; raises
-    GravityEstimateError when too sparse). Returns (image, gravity, estimated, all_invalid);
-    an all-invalid frame gives (zeros, gravity as given, False, True).
+    gravity: unit vector or None (estimated; raises GravityEstimateError when too sparse).
     """
+    if encoding != "gupta":
+        raise ValueError(f"encoding: the compiled path computes gupta only, got {encoding!r}")
     ws = workspace or Workspace()
-    p = _Prepared(depth_m, intr, missing, ws)
+    p = _Prepared(depth_m.astype(np.float64, copy=False), intrinsics, missing, ws)
     h, w = depth_m.shape
     if p.n_filled == 0:
-        return np.zeros((h, w, 3), np.uint8), gravity, False, True
+        return None, gravity, False
     estimated = gravity is None
-    g = _estimate(p, min_normals) if estimated else np.asarray(gravity, np.float64)
+    g = _estimate(p, min_gravity_normals) if estimated else np.asarray(gravity, np.float64)
     K = _kernels()
     angle = ws.get("nx", (h, w))  # the 21x21 normals are done with: reuse their storage
     K.angle_cosines(*p.fit_args(ANGLE_RADIUS), g, angle)
@@ -207,7 +193,7 @@ def gupta_image(depth_m: np.ndarray, intr: Intrinsics, gravity: np.ndarray | Non
     K.encode_channels(p.depth_m, angle, p.u_c, p.v_r, float(r[0, 1]), float(r[1, 1]), float(r[2, 1]),
                       100.0 * float(camera_height) if use_h else 0.0, use_h,
                       FLOOR_FALLBACK_CM[0], FLOOR_FALLBACK_CM[1], out)
-    return out, g, estimated, False
+    return out, g, estimated
 
 
 def warm_up() -> float:
@@ -223,8 +209,8 @@ def warm_up() -> float:
     missing[10:14, 10:14] = True
     ws = Workspace()
     try:
-        gupta_image(depth, intr, None, None, missing, 10, ws)  # the gravity kernels
+        encode(depth, intr, "gupta", None, None, None, missing, 10, ws)  # the gravity kernels
     except GravityUnsupported:
         pass  # a single plane does not determine "up"; the kernels have run
-    gupta_image(depth, intr, np.array([0.0, 1.0, 0.0]), 1.5, None, 10, ws)
+    encode(depth, intr, "gupta", np.array([0.0, 1.0, 0.0]), 1.5, None, None, 10, ws)
     return time.perf_counter() - t

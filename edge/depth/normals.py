@@ -97,16 +97,8 @@ def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_fill
         bx, by, b1 = at(alpha), at(beta), at(t_1)
         # adjugate of [[sxx, sxy, sx], [sxy, syy, sy], [sx, sy, sm]] (symmetric); it scales the
         # solution by the window's determinant (>= 0), as the reference's adjugate solve does.
-        c00 = syy * sm - sy * sy
-        c01 = sx * sy - sxy * sm
-        c02 = sxy * sy - syy * sx
-        c11 = sxx * sm - sx * sx
-        c12 = sxy * sx - sxx * sy
-        c22 = sxx * syy - sxy * sxy
-        al = c00 * bx + c01 * by + c02 * b1
-        be = c01 * bx + c11 * by + c12 * b1
-        ga = c02 * bx + c12 * by + c22 * b1
-        _singular_windows(sxx, sxy, sx, c00, c01, c02, al, be, ga)
+        al, be, ga, det = adjugate_solve(sxx, sxy, sx, syy, sy, sm, bx, by, b1)
+        _singular_windows(det, al, be, ga)
         # Orientation: the reference flips by sign(n_z), then by sign(n . P) (sign 0 -> +1).
         # n . P = Z * (a*u + b*v + c) = Z * gamma at the window centre, so with Z > 0 the net
         # rule is "flip where gamma < 0"; a point at the origin (Z = 0) keeps sign(n_z).
@@ -125,7 +117,25 @@ def local_plane_fit(inv: np.ndarray, valid: np.ndarray, radius: int, centre_fill
     return alpha, beta, gamma
 
 
-def _singular_windows(sxx, sxy, sx, c00, c01, c02, al, be, ga) -> None:
+def adjugate_solve(sxx, sxy, sx, syy, sy, s1, tx, ty, t1):
+    """(alpha, beta, gamma) = adj(M) (tx, ty, t1) for the symmetric normal matrix
+    M = [[sxx, sxy, sx], [sxy, syy, sy], [sx, sy, s1]] of a window, and det(M).
+
+    The solution is scaled by det(M) (>= 0), as the reference's adjugate solve is. Plain
+    arithmetic, so the same function serves numpy arrays here and, compiled, the scalars of
+    edge.depth._kernels (where the moments are int64, so the cofactors are exact).
+    """
+    c00 = syy * s1 - sy * sy
+    c01 = sx * sy - sxy * s1
+    c02 = sxy * sy - syy * sx
+    c11 = sxx * s1 - sx * sx
+    c12 = sxy * sx - sxx * sy
+    c22 = sxx * syy - sxy * sxy
+    det = sxx * c00 + sxy * c01 + sx * c02
+    return (c00 * tx + c01 * ty + c02 * t1, c01 * tx + c11 * ty + c12 * t1, c02 * tx + c12 * ty + c22 * t1, det)
+
+
+def _singular_windows(det, al, be, ga) -> None:
     """No normal (0 -> NaN) where the window's samples are collinear: one sample, or a row,
     column or diagonal line of them next to a hole. The normal matrix is singular there (its
     integer determinant is exactly 0): in exact arithmetic the adjugate solve gives 0, i.e. the
@@ -135,9 +145,47 @@ def _singular_windows(sxx, sxy, sx, c00, c01, c02, al, be, ga) -> None:
     normals bias the gravity estimate (measured: 4e-4 rad on the bench scene, from one-pixel
     rows of ground at the horizon). The compiled path (edge.depth._kernels) applies the same
     rule, so both agree on these pixels."""
-    sing = np.flatnonzero(sxx * c00 + sxy * c01 + sx * c02 == 0)  # exact: integers < 2^53
+    sing = np.flatnonzero(det == 0)  # exact: integers < 2^53
     for x in (al, be, ga):
         x[sing] = 0.0
+
+
+def pixel_rays(intrinsics: Intrinsics, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
+    """(c - cx) / fx per column and (r - cy) / fy per row, computed in float64, as ``dtype``."""
+    u = (np.arange(intrinsics.width, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
+    v = (np.arange(intrinsics.height, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
+    return u.astype(dtype, copy=False), v.astype(dtype, copy=False)
+
+
+def camera_normals(alpha: np.ndarray, beta: np.ndarray, gamma: np.ndarray, fx: float, fy: float,
+                   u_c: np.ndarray, v_r: np.ndarray):
+    """Window-local fit -> camera-frame normal (a, b, c) of the plane aX + bY + cZ = 1, not
+    normalised, in the fit's dtype: a = fx*alpha, b = fy*beta, c = gamma - a*u_c - b*v_r.
+    alpha and beta are overwritten with a and b."""
+    t = alpha.dtype.type
+    a = np.multiply(alpha, t(fx), out=alpha)
+    b = np.multiply(beta, t(fy), out=beta)
+    c = gamma - a * u_c[None, :]
+    c -= b * v_r[:, None]
+    return a, b, c
+
+
+def unit_normals(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The normals (a, b, c) that exist (not 0, 0, 0), normalised: 3 x K float64."""
+    norm2 = a * a
+    norm2 += b * b
+    norm2 += c * c
+    keep = norm2 > 0  # windows without samples have no normal
+    inv_norm = 1.0 / np.sqrt(norm2[keep].astype(np.float64, copy=False))
+    return np.stack([a[keep] * inv_norm, b[keep] * inv_norm, c[keep] * inv_norm])
+
+
+def clamped_arccos(cos: np.ndarray) -> np.ndarray:
+    """arccos of cos clamped to [-1, 1], in place (float32 or float64). MATLAB's max(-1, NaN)
+    is -1: a pixel without a normal (0/0 = NaN) gets pi, i.e. 180 degrees (fmax does the same)."""
+    np.fmax(cos, -1.0, out=cos)
+    np.fmin(cos, 1.0, out=cos)
+    return np.arccos(cos, out=cos)
 
 
 @dataclass(frozen=True)
@@ -155,12 +203,10 @@ class FitInput:
 
 def fit_input(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics,
               z_points: np.ndarray | None = None) -> FitInput:
-    h, w = z.shape
     valid = np.ascontiguousarray(valid, bool)
     inv = cv2.divide(1.0, np.ascontiguousarray(z, np.float64))  # IEEE 1/z, as np.divide
     inv = cv2.bitwise_and(inv, inv, mask=valid.view(np.uint8))  # 0 where not valid
-    u_c = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
-    v_r = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
+    u_c, v_r = pixel_rays(intrinsics)
     zp = z if z_points is None else z_points
     return FitInput(inv, valid, zp > 0, u_c, v_r, float(intrinsics.fx), float(intrinsics.fy))
 
@@ -168,11 +214,7 @@ def fit_input(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics,
 def plane_normals_from(fi: FitInput, radius: int):
     """(a, b, c) of :func:`plane_normals_raw` from a prepared :class:`FitInput`."""
     alpha, beta, gamma = local_plane_fit(fi.inv, fi.valid, radius, fi.filled, fi.u_c, fi.v_r, fi.fx, fi.fy)
-    a = np.multiply(alpha, fi.fx, out=alpha)
-    b = np.multiply(beta, fi.fy, out=beta)
-    c = gamma - a * fi.u_c[None, :]
-    c -= b * fi.v_r[:, None]
-    return a, b, c
+    return camera_normals(alpha, beta, gamma, fi.fx, fi.fy, fi.u_c, fi.v_r)
 
 
 def plane_normals_raw(z: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, radius: int,

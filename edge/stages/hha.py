@@ -16,14 +16,13 @@ keeps the frame's shape and a nearest downsample to the model's size returns it 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-
-import numpy as np
 
 from ..depth.gravity import GravityEstimateError, GravityUnsupported
 from ..depth.hha import ENCODINGS, HhaRanges, compute_hha
 from ..depth.resample import decimate, upsample_nearest
+from ..depth.shared import MIN_GRAVITY_NORMALS, unit_vector3
 from ..frame import Frame
 from ..stage import StageContext
 
@@ -38,18 +37,19 @@ class HhaConfig:
     fallback_gravity: list[float] = field(default_factory=lambda: [0.0, 1.0, 0.0])
     #: use frame.camera_height when present (height above ground); else the lowest-point rule
     use_camera_height: bool = True
-    #: JSON file with the training ranges (HhaRanges.to_dict()); empty = the defaults below
+    #: JSON file with the training ranges (HhaRanges.to_dict()); empty = the ranges below
     ranges_file: str = ""
     #: a model bundle whose depth encoding and ranges to use (then encoding/ranges here must agree or be default)
     bundle: str = ""
-    depth_min: float = 0.5
-    depth_max: float = 20.0
-    height_min: float = -1.0
-    height_max: float = 25.0
-    angle_min: float = 0.0
-    angle_max: float = 180.0
+    #: the training ranges (defaults: HhaRanges')
+    depth_min: float = HhaRanges.depth_min
+    depth_max: float = HhaRanges.depth_max
+    height_min: float = HhaRanges.height_min
+    height_max: float = HhaRanges.height_max
+    angle_min: float = HhaRanges.angle_min
+    angle_max: float = HhaRanges.angle_max
     #: fewest normals for a gravity estimate
-    min_gravity_normals: int = 500
+    min_gravity_normals: int = MIN_GRAVITY_NORMALS
     #: compute HHA at: frame (its size) | model (the bundle's input size, or the frame's if that is
     #: smaller; needs bundle) | WxH
     resolution: str = "frame"
@@ -59,8 +59,7 @@ class HhaConfig:
             raise ValueError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {self.encoding!r}")
         if self.gravity not in ("frame", "estimate"):
             raise ValueError(f"gravity: expected 'frame' or 'estimate', got {self.gravity!r}")
-        g = np.asarray(self.fallback_gravity, float)
-        if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
+        if unit_vector3(self.fallback_gravity) is None:
             raise ValueError(f"fallback_gravity: expected a non-zero [gx, gy, gz], got {self.fallback_gravity}")
         if not self.ranges_file:
             self.ranges()
@@ -90,8 +89,7 @@ class HhaConfig:
             except (json.JSONDecodeError, ValueError, TypeError) as exc:
                 raise ValueError(f"ranges_file: {p}: {exc}") from None
         try:
-            return HhaRanges(self.depth_min, self.depth_max, self.height_min, self.height_max,
-                             self.angle_min, self.angle_max)
+            return HhaRanges(**{f.name: getattr(self, f.name) for f in fields(HhaRanges)})
         except ValueError as exc:
             raise ValueError(str(exc)) from None
 
@@ -126,8 +124,7 @@ class HhaStage:
             self.work_size = (b.width, b.height)
         elif self.cfg.resolution != "frame":
             self.work_size = self.cfg.fixed_size()
-        g = np.asarray(self.cfg.fallback_gravity, np.float64)
-        self.last_gravity = g / np.linalg.norm(g)
+        self.last_gravity = unit_vector3(self.cfg.fallback_gravity)
         self.workspace = None
         if self.encoding == "gupta":
             from ..depth import hha_numba

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cleanup import CleanupConfig, fill_small_holes, invalidate
+from ..cleanup import CleanupConfig, fill_small_holes, invalidate
 
 
 def _shifts(d: np.ndarray, r: int, fill: float):

@@ -10,8 +10,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..frame import Intrinsics
-from .gravity import gravity_from_normals_reference, rotation_to_gravity
+from ...frame import Intrinsics
+from ..gravity import rotation_to_gravity
+from .gravity import gravity_from_normals_reference
 
 
 def _box(x, r):
