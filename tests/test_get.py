@@ -13,9 +13,8 @@ import time
 import pytest
 
 from conftest import PY, ROOT, arborseg
+from edge.cli.get_cmd import format_list, format_stats
 from zenoh_util import free_port
-
-pytestmark = pytest.mark.slow
 
 
 def _edge(tmp_path, robot: str, camera: str, port: int, queryable: bool = True) -> subprocess.Popen:
@@ -72,6 +71,7 @@ def front(tmp_path_factory):
     _stop(proc)
 
 
+@pytest.mark.slow
 def test_info_reads_back_what_the_edge_publishes(front):
     p = arborseg("get", "--connect", front, "--robot", "orchard1", "--camera", "front", "--json", timeout=60)
     assert p.returncode == 0, p.stderr
@@ -93,16 +93,20 @@ def test_info_reads_back_what_the_edge_publishes(front):
     assert any(x.startswith("  streams      labels ") and "arborseg/orchard1/front/labels" in x for x in lines)
 
 
+@pytest.mark.slow
 def test_stats_gives_the_edge_rate(front):
     time.sleep(1.2)  # a full stats window since the edge started
     p = arborseg("get", "stats", "--connect", front, "--robot", "orchard1", "--camera", "front", "--json", timeout=60)
     assert p.returncode == 0, p.stderr
     doc = json.loads(p.stdout)
     assert 4 < doc["fps"] < 16 and doc["frames"] >= 10  # a 10 Hz scene
-    p = arborseg("get", "stats", "--connect", front, "--robot", "orchard1", "--camera", "front", timeout=60)
-    assert p.returncode == 0 and "  rate         " in p.stdout and " fps over " in p.stdout, p.stdout
+    assert doc["robot"] == "orchard1" and len(doc["edge"]) == 32
+    text = format_stats(doc).splitlines()
+    assert text[1] == (f"  rate         {doc['fps']:.1f} fps over {doc['window_s']:.1f} s, {doc['frames']} frames "
+                       f"since start, last seq {doc['seq']}")
 
 
+@pytest.mark.slow
 def test_list_shows_live_cameras_and_forgets_a_stopped_one(front, tmp_path):
     port = free_port()
     down = _edge(tmp_path, "orchard2", "down", port, queryable=False)  # only its liveliness token tells
@@ -114,8 +118,7 @@ def test_list_shows_live_cameras_and_forgets_a_stopped_one(front, tmp_path):
         assert set(cams) == {("orchard1", "front"), ("orchard2", "down")}
         assert cams["orchard1", "front"]["alive"] and cams["orchard1", "front"]["info"]["model"] == "ground-truth"
         assert cams["orchard2", "down"]["alive"] and cams["orchard2", "down"]["info"] is None
-        p = arborseg("get", "--list", *both, timeout=60)
-        rows = [x.split() for x in p.stdout.splitlines()]
+        rows = [x.split() for x in format_list(json.loads(p.stdout)["cameras"]).splitlines()]
         assert rows[0] == ["ROBOT", "CAMERA", "ALIVE", "MODEL", "SIZE", "CLASSES", "EDGE"]
         assert rows[1][:6] == ["orchard1", "front", "yes", "ground-truth", "64x48", "tree6/v1"]
         assert rows[2] == ["orchard2", "down", "yes", "-", "-", "-", "-"] and rows[3] == ["2", "cameras"]
@@ -126,6 +129,7 @@ def test_list_shows_live_cameras_and_forgets_a_stopped_one(front, tmp_path):
     assert [(c["robot"], c["camera"]) for c in json.loads(p.stdout)["cameras"]] == [("orchard1", "front")]
 
 
+@pytest.mark.slow
 def test_nothing_answering_is_one_line_and_exit_1(front):
     p = arborseg("get", "--connect", front, "--robot", "nobody", "--timeout", "1", timeout=60)
     assert p.returncode == 1 and p.stdout == ""
@@ -136,6 +140,18 @@ def test_nothing_answering_is_one_line_and_exit_1(front):
     assert p.returncode == 1 and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert "nothing answered within 1 s: no zenoh peer or router reachable at tcp/127.0.0.1:" in p.stderr
     assert time.monotonic() - t0 < 15
-    p = arborseg("get", "--robot", "a/b", timeout=60)
-    assert p.returncode == 2 and "Traceback" not in p.stderr
-    assert p.stderr.strip() == "arborseg: error: get --robot: expected letters, digits, '_', '-' or '.', got 'a/b'"
+
+
+
+def test_a_bad_name_is_a_usage_error(capsys):
+    from edge.cli.main import build_parser
+
+    def main(argv):
+        args = build_parser(only="get").parse_args(argv)
+        return args.func(args)
+
+    assert main(["get", "--robot", "a/b"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "arborseg: error: get --robot: expected letters, digits, '_', '-' or '.', got 'a/b'"
+    assert main(["get", "--list", "--connect", "127.0.0.1:7447"]) == 2  # no PROTO/
+    assert capsys.readouterr().err.startswith("arborseg: error: get --connect[0]: expected an endpoint")
