@@ -163,12 +163,16 @@ def test_operator_page_draws_views_legend_hint_and_sees_an_edge_go_offline(tmp_p
         assert rect[0] >= 4 * 64 and abs(rect[1] / rect[0] - 48 / 64) < 0.02
 
         # the MAVLink picture: 24 sectors, the distances the mavlink sink sends for that frame
-        seq = int(browser.js("document.getElementById('polar').dataset.seq"))
-        drawn_cm = [int(v) for v in browser.js("document.getElementById('polar').dataset.cm").split(",")]
-        want = expected_sectors_cm(seq)
+        # (read at once: the page redraws it as frames come)
+        seq, cm, obstacles, views_seq = browser.js(
+            "(() => { const p = document.getElementById('polar').dataset;"
+            "return [p.seq, p.cm, p.obstacles, document.getElementById('v-labels').dataset.seq]; })()")
+        assert seq == views_seq, "the polar plot is of the frame the views show"
+        drawn_cm = [int(v) for v in cm.split(",")]
+        want = expected_sectors_cm(int(seq))
         assert len(drawn_cm) == 24 and any(v <= 1000 for v in want), want
         assert max(abs(a - b) for a, b in zip(drawn_cm, want)) <= 1, (seq, drawn_cm, want)
-        assert browser.js("document.getElementById('polar').dataset.obstacles") == str(sum(v <= 1000 for v in want))
+        assert obstacles == str(sum(v <= 1000 for v in want))
         assert browser.js("document.getElementById('hint-text').dataset.leafFrac") not in ("", None)
 
         # per-stream rate and latency of the labels

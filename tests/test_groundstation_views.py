@@ -60,9 +60,9 @@ def test_the_mavlink_picture_is_what_the_mavlink_sink_sends_for_that_frame():
 
     sink = MavlinkSink(MavlinkConfig())
     sink.ctx = _Ctx()
-    frames = scene_frames(31, 96, 72)
+    frames = scene_frames(21)
     checked = 0
-    for f in frames[::6]:
+    for f in frames[::5]:
         st = station()
         feed(st, [f])
         view = source_view(st, "robot1/cam0")
@@ -196,9 +196,9 @@ def test_sources_are_kept_apart_go_offline_and_hostile_samples_are_counted(monke
 
 
 def test_a_publisher_restart_starts_the_frames_afresh():
-    frames = scene_frames(30)
+    frames = scene_frames(22)
     st = station()
-    feed(st, frames[20:])
+    feed(st, frames[10:])
     feed(st, frames[:2])  # seq 0 and 1 again: the edge restarted
     src = st.sources["robot1/cam0"]
     assert list(src.frames[schema.LABELS]) == [0, 1] and src.view_seq() == 1

@@ -36,18 +36,21 @@ header { display: flex; align-items: center; gap: 1em; flex-wrap: wrap; }
 table { border-collapse: collapse; } td, th { padding: 0.1em 0.6em; text-align: left; }
 th { color: #aaa; font-weight: normal; }
 #sources tr[data-name] { cursor: pointer; } #sources tr.selected { background: #2a3340; }
-#main { display: grid; grid-template-columns: minmax(0, 1fr) 320px; gap: 1em; }
+#main { display: grid; grid-template-columns: minmax(0, 1fr) 340px; gap: 1em; }
+aside { font-size: 12px; min-width: 0; } aside h2 { font-size: 13px; margin: 0.6em 0 0.2em; }
+aside td, aside th { padding: 0.1em 0.35em; white-space: nowrap; }
 #views { display: grid; grid-template-columns: repeat(2, minmax(0, 1fr)); gap: 0.5em; }
 figure { margin: 0; background: #000; border: 1px solid #333; }
 figcaption { padding: 0.2em 0.4em; color: #ccc; display: flex; gap: 0.6em; align-items: center; flex-wrap: wrap; }
-canvas.view { display: block; width: 100%; height: auto; max-height: calc(50vh - 5em); object-fit: contain;
+/* two rows of views fit the window under the title lines; each keeps its aspect (letterboxed) */
+canvas.view { display: block; width: 100%; height: auto; max-height: calc(50vh - 70px); object-fit: contain;
               image-rendering: pixelated; }
 #tiles { display: grid; grid-template-columns: repeat(auto-fill, minmax(280px, 1fr)); gap: 0.5em; margin: 0.5em 0; }
 #tiles figure { cursor: pointer; } #tiles canvas { max-height: 35vh; }
 #legend { list-style: none; padding: 0; margin: 0.3em 0; columns: 2; }
 #legend li { margin: 0.1em 0; } .swatch { display: inline-block; width: 1.1em; height: 1.1em; vertical-align: middle;
   margin-right: 0.4em; border: 1px solid #777; }
-#polar { display: block; width: 300px; height: 300px; background: #0b0b0b; border: 1px solid #333; }
+#polar { display: block; width: 260px; height: 260px; background: #0b0b0b; border: 1px solid #333; }
 .bar { display: inline-block; height: 0.8em; background: #6a6; }
 .muted { color: #999; } .ramp { height: 0.7em; width: 8em; display: inline-block;
   background: linear-gradient(to right, #7a0403, #f56918, #e1dd37, #61fc6c, #1bcfd4, #466be3, #30123b); }
@@ -59,14 +62,13 @@ canvas.view { display: block; width: 100%; height: auto; max-height: calc(50vh -
   <label><input type="checkbox" id="side"> side by side</label>
   <label><input type="checkbox" id="hold"> hold frame</label>
 </header>
-<table id="sources"><thead><tr><th>edge</th><th>key expression</th><th>labels</th><th>latency p50</th>
-<th>drops</th></tr></thead><tbody></tbody></table>
 <section id="tiles" hidden></section>
 <div id="main">
 <section>
-  <h2><span id="robot">-</span> <span class="badge" id="edge-state" data-state="unknown">waiting</span></h2>
-  <p class="muted">frame <span id="seq">-</span> &middot; <span id="fps">-</span> fps (labels) &middot;
-  edge fps <span id="edgefps">-</span> &middot; model <span id="model">-</span></p>
+  <h2><span id="robot">-</span> <span class="badge" id="edge-state" data-state="unknown">waiting</span>
+  <span class="muted" style="font-weight: normal; font-size: 13px">frame <span id="seq">-</span> &middot;
+  <span id="fps">-</span> fps (labels) &middot; edge fps <span id="edgefps">-</span> &middot;
+  model <span id="model">-</span></span></h2>
   <div id="views">
     <figure><canvas class="view" id="v-composite"></canvas><figcaption>color + labels
       <input type="range" id="opacity" min="0" max="100" value="50"> <span id="opacity-value">50%</span>
@@ -79,13 +81,17 @@ canvas.view { display: block; width: 100%; height: auto; max-height: calc(50vh -
   </div>
 </section>
 <aside>
+  <h2>edges heard</h2>
+  <table id="sources"><thead><tr><th>state</th><th>key expression</th><th>labels</th><th>latency</th>
+  <th>drops</th></tr></thead><tbody></tbody></table>
   <h2>classes</h2><ul id="legend"></ul>
   <h2>MAVLink picture</h2>
-  <canvas id="polar" width="300" height="300"></canvas>
+  <canvas id="polar" width="260" height="260"></canvas>
   <p id="hint-text" class="muted">-</p>
   <h2>streams</h2>
-  <table id="streams"><thead><tr><th>stream</th><th>Hz</th><th>latency p50/p99 ms</th><th>recv</th>
-  <th>gaps</th><th>err</th></tr></thead><tbody></tbody></table>
+  <table id="streams" title="latency: from capture on the edge to receipt here"><thead><tr><th>stream</th>
+  <th>Hz</th><th>latency ms</th><th>recv</th><th>gaps</th><th>err</th></tr></thead><tbody></tbody></table>
+  <p class="muted">latency: capture on the edge &rarr; received here, p50 / p99</p>
   <p id="drops" class="muted">-</p>
   <table id="fractions"></table>
 </aside>
@@ -102,8 +108,8 @@ window.arborFrames = frames;
 const params = new URLSearchParams(location.search);
 if (params.get("src")) selected = params.get("src");
 if (params.get("side") === "1") { side = true; $("side").checked = true; }
-if (params.get("opacity")) { opacity = Math.min(1, Math.max(0, Number(params.get("opacity")) / 100));
-  $("opacity").value = String(Math.round(opacity * 100)); }
+if (params.get("opacity")) { opacity = Math.min(1, Math.max(0, Number(params.get("opacity")) / 100) || 0);
+  $("opacity").value = String(Math.round(opacity * 100)); $("opacity-value").textContent = $("opacity").value + "%"; }
 
 function pixelSum(g, w, h) {
   const px = g.getImageData(0, 0, w, h).data;
@@ -171,7 +177,8 @@ async function load(s) {
   try {
     const kinds = s.view.have.filter((k) => ["color", "overlay", "labels", "depth", "masked_depth"].includes(k));
     const got = await Promise.all(kinds.map((k) => bitmap(s.name, k, seq)));
-    const f = {seq: seq};
+    // the MAVLink picture of this very frame, so that it stays with the views (and is held with them)
+    const f = {seq: seq, hint: s.hint, hint_note: s.hint_note};
     kinds.forEach((k, i) => { if (got[i] && got[i].seq === seq) f[k] = got[i]; });
     if (hold && frames[s.name]) return;  // held while these were on their way
     frames[s.name] = f;
@@ -184,19 +191,20 @@ async function load(s) {
 function drawPolar(hint) {
   const cv = $("polar"), g = cv.getContext("2d"), W = cv.width, c = W / 2, R = W / 2 - 22;
   g.clearRect(0, 0, W, W);
-  g.strokeStyle = "#333"; g.fillStyle = "#888"; g.font = "11px sans-serif"; g.textAlign = "center";
+  g.strokeStyle = "#333"; g.fillStyle = "#888"; g.font = "11px sans-serif"; g.textAlign = "left";
   if (!hint) { Object.assign(cv.dataset, {sectors: "0", obstacles: "0", cm: "", seq: ""}); return; }
   const max = hint.max_distance_m;
   for (let k = 1; k <= 4; k++) {
     g.beginPath(); g.arc(c, c, R * k / 4, 0, 2 * Math.PI); g.stroke();
-    g.fillText((max * k / 4).toFixed(1) + " m", c, c - R * k / 4 - 2);
+    g.fillText((max * k / 4).toFixed(1) + " m", c + R * k / 4 * 0.71 + 2, c + R * k / 4 * 0.71 + 10);
   }
-  g.beginPath(); g.moveTo(c, c); g.lineTo(c, c - R - 8); g.stroke(); g.fillText("forward", c, 12);
+  g.beginPath(); g.moveTo(c, c); g.lineTo(c, c - R - 8); g.stroke();
+  g.textAlign = "center"; g.fillText("forward", c, 12);
   const rad = (deg) => (deg - 90) * Math.PI / 180;  // body angle: 0 forward (up), clockwise
   let drawn = 0, hits = 0;
   for (const s of hint.sectors) {
     const a0 = s.angle_deg - hint.increment_deg / 2, a1 = s.angle_deg + hint.increment_deg / 2;
-    let r = R, fill = "rgba(120,120,120,0.25)";
+    let r = R, fill = "rgba(150,150,150,0.18)";
     if (s.state === "clear") fill = "rgba(60,170,80,0.35)";
     if (s.state === "obstacle") {
       r = R * Math.min(1, s.distance_m / max); hits++;
@@ -218,7 +226,7 @@ function renderSources(state) {
     if (s.name === selected) tr.className = "selected";
     const drops = s.drops.seq_gaps.labels + s.drops.station_queue + s.drops.bad_samples;
     tr.innerHTML = "<td class=badge></td><td></td><td>" + fmt(lab.rate_hz, 1) + " Hz</td><td>" +
-      fmt(lab.latency_p50_ms, 1) + " ms</td><td>" + drops + "</td>";
+      fmt(lab.latency_p50_ms, 0) + " ms</td><td>" + drops + "</td>";
     tr.cells[0].textContent = s.state; tr.cells[1].textContent = s.key;
     tr.onclick = () => { selected = s.name; render(lastState); };
     body.appendChild(tr);
@@ -280,7 +288,7 @@ function renderDetail(s) {
     if (!st.received && !st.errors) continue;
     rows.push("<tr data-stream='" + name + "' data-rate='" + fmt(st.rate_hz, 2) + "' data-latency='" +
       fmt(st.latency_p50_ms, 1) + "'><td>" + name + "</td><td>" + fmt(st.rate_hz, 1) + "</td><td>" +
-      fmt(st.latency_p50_ms, 1) + " / " + fmt(st.latency_p99_ms, 1) + "</td><td>" + st.received + "</td><td>" +
+      fmt(st.latency_p50_ms, 0) + " / " + fmt(st.latency_p99_ms, 0) + "</td><td>" + st.received + "</td><td>" +
       st.seq_gaps + "</td><td>" + st.errors + "</td></tr>");
   }
   $("streams").tBodies[0].innerHTML = rows.join("");
@@ -294,16 +302,17 @@ function renderDetail(s) {
     "<tr><td>" + k + "</td><td>" + (100 * v).toFixed(1) + "%</td><td><span class=bar style='width:" +
     Math.round(150 * v) + "px'></span></td></tr>");
   $("fractions").innerHTML = rowsF.join("");
-  drawPolar(s.hint);
+  const shown = frames[s.name] || {seq: s.view.seq, hint: s.hint, hint_note: s.hint_note};
+  drawPolar(shown.hint);
   const polar = $("polar");
-  polar.dataset.seq = s.hint ? String(s.view.seq) : "";
-  const h = s.hint, text = $("hint-text");
-  if (!h) { text.textContent = s.hint_note; text.dataset.leafFrac = ""; return; }
+  polar.dataset.seq = shown.hint ? String(shown.seq) : "";
+  const h = shown.hint, text = $("hint-text");
+  if (!h) { text.textContent = shown.hint_note; text.dataset.leafFrac = ""; return; }
   const near = h.sectors.filter((x) => x.state === "obstacle").sort((a, b) => a.distance_m - b.distance_m)[0];
   text.textContent = "nearest wood " + (near ? fmt(near.distance_m, 2) + " m at " + fmt(near.angle_deg, 0) +
     "\\u00b0" : "none within " + h.max_distance_m + " m") + " \\u00b7 leaf fraction " +
     fmt(100 * h.leaf_frac, 1) + "% \\u00b7 wood " + fmt(100 * h.wood_frac, 1) + "% (" + h.sectors.length +
-    " sectors, " + h.obstacles + "; " + s.hint_note + ")";
+    " sectors, " + h.obstacles + "; " + shown.hint_note + ")";
   text.dataset.leafFrac = String(h.leaf_frac);
 }
 function render(state) {

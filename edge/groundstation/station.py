@@ -45,7 +45,14 @@ INFO_RETRY_MAX_S = 10.0
 
 
 def _new_streams() -> dict[str, StreamStats]:
-    return {s: StreamStats(every_frame=s in (schema.LABELS, schema.MASKED_DEPTH)) for s in schema.STREAMS}
+    # stats come once a second: a rate over 2 s would read 0 or 1 Hz by the phase of the window
+    return {s: StreamStats(every_frame=s in (schema.LABELS, schema.MASKED_DEPTH),
+                           window_s=5.0 if s == schema.STATS else 2.0) for s in schema.STREAMS}
+
+
+def _incomplete(info: dict | None) -> bool:
+    """No info yet, or one sent before the edge's first frame (intrinsics null): ask again."""
+    return info is None or (isinstance(info, dict) and "intrinsics" in info and info["intrinsics"] is None)
 
 
 def _wildcard(chunk: str) -> bool:
@@ -275,7 +282,7 @@ class GroundStation:
             try:
                 src = self.handle(item)
                 now = time.monotonic()
-                if src is not None and src.info is None and now >= src.info_next_s:
+                if src is not None and _incomplete(src.info) and now >= src.info_next_s:
                     # a publisher appeared after we started: discover what it is, backing off
                     # so that one without a queryable does not stall the decoding
                     src.info_next_s = now + src.info_wait_s
@@ -433,7 +440,7 @@ class GroundStation:
     def snapshot(self) -> dict:
         now = self.clock()
         with self._lock:
-            sources = {name: self._source_view(src, now) for name, src in self.sources.items()}
+            sources = {name: self._source_view(src, now) for name, src in sorted(self.sources.items())}
             objs = list(self.sources.values())
         for src in objs:
             view = sources[src.name]
