@@ -189,6 +189,15 @@ def test_sources_are_kept_apart_go_offline_and_hostile_samples_are_counted(monke
 
     text = json.dumps(finite(st.snapshot()), allow_nan=False)
     assert '"fps": null' in text and '"put_errors": null' in text
+    # a depth frame of another size than its labels (each matching its own header): no picture, a note
+    small = scene_frames(1, 32, 24)[0]
+    payload, att = ZenohPublisherSink(ZenohConfig(labels_from="gt"))._encode(
+        schema.DEPTH, small, small.gt_labels, "m")
+    att = json.dumps({**json.loads(att), "seq": 2}).encode()
+    st.handle(Received(schema.key("robot1", "cam0", schema.DEPTH), payload, att, time.time_ns()))
+    view = source_view(st, "robot1/cam0")
+    assert view["view"]["seq"] == 2 and view["hint"] is None and view["hint_note"] == "labels and depth of frame 2 differ in size"
+    assert st.view_image("robot1/cam0", "depth", 2)[1] == "image/png"
     # no more than MAX_SOURCES robot/camera pairs are kept
     monkeypatch.setattr(station_mod, "MAX_SOURCES", 2)
     feed(st, frames[:1], robot="robot3", info=False)
@@ -196,13 +205,23 @@ def test_sources_are_kept_apart_go_offline_and_hostile_samples_are_counted(monke
 
 
 def test_a_publisher_restart_starts_the_frames_afresh():
+    import dataclasses
+
     frames = scene_frames(22)
     st = station()
+    feed(st, frames[:2])
+    before = st.view_image("robot1/cam0", "labels", 1)[2], source_view(st, "robot1/cam0")["hint"]
     feed(st, frames[10:])
-    feed(st, frames[:2])  # seq 0 and 1 again: the edge restarted
+    # seq 0 and 1 again, of other pictures: the edge restarted
+    feed(st, [dataclasses.replace(f, seq=k) for k, f in enumerate(frames[20:22])])
     src = st.sources["robot1/cam0"]
     assert list(src.frames[schema.LABELS]) == [0, 1] and src.view_seq() == 1
     assert source_view(st, "robot1/cam0")["streams"]["labels"]["seq_resets"] == 1
+    # nothing drawn for the first seq 1 is shown for the second
+    png = st.view_image("robot1/cam0", "labels", 1)[2]
+    got = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGB)
+    assert png != before[0] and np.array_equal(got, SIX.colorize(frames[21].gt_labels))
+    assert source_view(st, "robot1/cam0")["hint"] != before[1]
 
 
 class _Pub:
@@ -242,3 +261,46 @@ def test_previews_go_out_together_at_the_preview_rate_and_decode_to_the_frame():
     assert math.isclose(float(np.abs(rgb.astype(int) - frames[0].rgb).mean()), 0, abs_tol=6)
     assert schema.ENCODINGS[schema.COLOR] == "image/jpeg;arborseg.color"
     assert schema.ENCODINGS[schema.DEPTH] == "image/png;arborseg.depth.u16.mm"
+
+
+def _hostile_items():
+    from hypothesis import strategies as st
+
+    sink = ZenohPublisherSink(ZenohConfig(labels_from="gt"))
+    # well-formed payloads of two frame sizes: a header may announce either
+    good = [sink._encode(s, f, f.gt_labels, "m")[0] for f in (scene_frames(1)[0], scene_frames(1, 32, 24)[0])
+            for s in STREAMS]
+    header = st.fixed_dictionaries({
+        "schema": st.sampled_from([1, 1, 2]), "seq": st.integers(-2, 3), "t_capture_ns": st.integers(0, 2**63),
+        "width": st.sampled_from([0, 32, 64, 10**9]), "height": st.sampled_from([0, 24, 48]),
+        "classes": st.sampled_from(["tree6/v1", "tree4/v1", "x"]), "model": st.just("m"),
+        "stream": st.sampled_from(list(schema.STREAMS))})
+    payload = st.one_of(st.sampled_from(good), st.binary(max_size=64),
+                        st.sampled_from(good).map(lambda b: b[: len(b) // 2]))
+    key = st.one_of(st.sampled_from([schema.key("robot1", "cam0", s) for s in STREAMS + (schema.STATS,)]),
+                    st.sampled_from(["arborseg/robot1/cam0", "arborseg/a b/c/labels", "other/robot1/cam0/labels"]))
+    return st.lists(st.tuples(key, payload, header.map(lambda h: json.dumps(h).encode())), min_size=1, max_size=6)
+
+
+@pytest.mark.slow
+def test_hostile_samples_never_break_the_page_state_or_the_pictures():
+    from hypothesis import HealthCheck, given, settings
+
+    from edge.groundstation.page import finite
+
+    @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(items=_hostile_items())
+    def check(items):
+        st = station()
+        feed(st, scene_frames(1))
+        for key, payload, att in items:
+            try:
+                st.handle(Received(key, payload, att, time.time_ns()))
+            except (schema.SchemaError, ValueError):
+                pass  # what the decode loop counts as a bad sample
+        json.dumps(finite(st.snapshot()), allow_nan=False)
+        for name in st.sources:
+            for kind in ("color", "overlay", "labels", "depth", "masked_depth"):
+                st.view_image(name, kind, None)
+
+    check()

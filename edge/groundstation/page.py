@@ -143,7 +143,10 @@ function drawComposite(cv, f) {
   return sum;
 }
 function drawPlain(cv, item) {
-  if (!item) return;
+  if (!item) {  // this frame has no such picture: show none rather than another frame's
+    const g = cv.getContext("2d"); g.fillStyle = "#000"; g.fillRect(0, 0, cv.width, cv.height);
+    cv.dataset.seq = ""; return;
+  }
   const w = item.bmp.width, h = item.bmp.height, g = ctx(cv, w, h);
   g.fillStyle = "#000"; g.fillRect(0, 0, w, h); g.drawImage(item.bmp, 0, 0);
   Object.assign(cv.dataset, {seq: String(item.seq), sum: String(pixelSum(g, w, h))});

@@ -78,7 +78,8 @@ class Source:
     bad_samples: int = 0
     info_next_s: float = 0.0
     info_wait_s: float = 1.0
-    #: (view seq, depth stream used) -> hint; (kind, seq) -> encoded view
+    # what was computed from which decoded arrays: a cache entry holds its inputs and is used only
+    # while they are the very objects held (a seq can come again, after a restart)
     _hint: tuple | None = None
     _span: tuple | None = None
     _encoded: OrderedDict = field(default_factory=OrderedDict)
@@ -97,8 +98,13 @@ class Source:
             ring.popitem(last=False)
 
     def view_seq(self) -> int | None:
-        """The newest frame with labels and a color image (or overlay); else the newest labels."""
+        """The frame the page shows: the newest with labels and every picture stream this source
+        sends; else the newest with labels and a color image (or overlay); else the newest labels."""
         labels = self.frames[schema.LABELS]
+        sent = [k for k in (schema.MASKED_DEPTH, schema.COLOR, schema.DEPTH, schema.OVERLAY) if self.frames[k]]
+        complete = [s for s in labels if all(s in self.frames[k] for k in sent)]
+        if complete:
+            return max(complete)
         for stream in (schema.COLOR, schema.OVERLAY):
             both = [s for s in self.frames[stream] if s in labels]
             if both:
@@ -334,7 +340,7 @@ class GroundStation:
                 self._save(src, "masked_depth", base + ".png", item.payload)
         elif stream in (schema.OVERLAY, schema.COLOR):
             rgb = schema.decode_jpeg(item.payload, item.key)
-            if att.width and rgb.shape[:2] != shape:
+            if rgb.shape[:2] != shape:
                 raise schema.SchemaError(f"{item.key}: image is {rgb.shape[0]}x{rgb.shape[1]} (HxW), the "
                                          f"attachment says {shape[0]}x{shape[1]}")
             with self._lock:
@@ -411,8 +417,10 @@ class GroundStation:
             info, classes = src.info, src.classes
         if depth is None:
             return None, "waiting for labels and depth of one frame"
-        if cached is not None and cached[0] == (seq, stream):
-            return cached[1], cached[2]
+        if cached is not None and cached[0] is labels and cached[1] is depth:
+            return cached[2], cached[3]
+        if depth.shape != labels.shape:  # each sample matched its own attachment, not one another
+            return None, f"labels and {stream} of frame {seq} differ in size"
         intr = views.intrinsics_of(info, labels.shape)
         if intr is None:
             return None, "waiting for the edge's intrinsics (info)"
@@ -420,21 +428,21 @@ class GroundStation:
         note = ("from depth and labels" if stream == schema.DEPTH else
                 "from masked depth: a sector that holds only leaves reads unknown")
         with self._lock:
-            src._hint = ((seq, stream), hint, note)
+            src._hint = (labels, depth, hint, note)
         return hint, note
 
     def depth_span(self, src: Source, seq: int | None) -> tuple[int, int] | None:
         """The depth span (mm) that both depth views of frame ``seq`` stretch their ramp over:
         that of the full depth when it is there, so the two views share one scale."""
         with self._lock:
-            if src._span is not None and src._span[0] == seq:
-                return src._span[1]
             depth = src.frames[schema.DEPTH].get(seq)
             if depth is None:
                 depth = src.frames[schema.MASKED_DEPTH].get(seq)
+            if src._span is not None and src._span[0] is depth:
+                return src._span[1]
         span = None if depth is None else views.depth_range_mm(depth)
         with self._lock:
-            src._span = (seq, span)
+            src._span = (depth, span)
         return span
 
     def snapshot(self) -> dict:
@@ -488,17 +496,18 @@ class GroundStation:
             if seq not in ring:
                 seq = max(ring)
             value = ring[seq]
-            cached = src._encoded.get((kind, seq))
-            names_palette = views.palette_of(src.info, src.classes)
+            palette = views.palette_of(src.info, src.classes)[1]
+            entry = src._encoded.get((kind, seq))
+            cached = entry[1] if entry is not None and entry[0] is value and entry[2] == palette else None
         if kind in (schema.COLOR, schema.OVERLAY):
             return seq, "image/jpeg", value
         if cached is None:
             if kind == schema.LABELS:
-                cached = views.encode_png_rgba(views.labels_rgba(value, names_palette[1]))
+                cached = views.encode_png_rgba(views.labels_rgba(value, palette))
             else:
                 cached = views.encode_png_rgb(views.depth_rgb(value, self.depth_span(src, seq)))
             with self._lock:
-                src._encoded[(kind, seq)] = cached
+                src._encoded[(kind, seq)] = (value, cached, palette)
                 while len(src._encoded) > 12:
                     src._encoded.popitem(last=False)
         return seq, "image/png", cached
