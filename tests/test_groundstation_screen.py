@@ -201,9 +201,14 @@ def test_operator_page_draws_views_legend_hint_and_sees_an_edge_go_offline(tmp_p
         for p in (*pubs.values(), station):
             if p.poll() is None:
                 p.terminate()
+        outputs = {}
         for p in (*pubs.values(), station):
             try:
-                p.communicate(timeout=15)
+                outputs[p] = p.communicate(timeout=15)
             except subprocess.TimeoutExpired:
                 p.kill()
-                p.communicate()
+                outputs[p] = p.communicate()
+    # the station's status lines come per edge, and its summary lists both
+    out, err = outputs[station]
+    assert "-- arborseg/robot1/cam0/* (online)" in err, err[-2000:]
+    assert [s["name"] for s in json.loads(out.strip().splitlines()[-1])["sources"]] == ["robot1/cam0", "robot2/cam0"]
