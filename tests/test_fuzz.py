@@ -164,7 +164,9 @@ def test_cli_validate_of_a_fuzzed_config_exits_cleanly(cfg):
     if p.returncode == 0:
         assert p.stdout.startswith("ok: ")
     else:
-        assert p.returncode == 2 and p.stderr.startswith("arborseg: error: ") and p.stderr.count("\n") == 1, p.stderr
+        lines = p.stderr.splitlines()
+        assert p.returncode == 2 and lines and p.stderr.endswith("\n"), p.stderr
+        assert all(line.startswith("arborseg: error: ") and len(line) > 17 for line in lines), p.stderr
 
 
 # -- model bundles ---------------------------------------------------------------------------
