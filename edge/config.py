@@ -261,16 +261,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     # the chain checks read every stage's declarations: only meaningful once each stage is valid
     errors.raise_if_any()
     check_fields(graph, stages)
-    pipeline = PipelineConfig(graph=graph, stages=stages, raw=raw)
-    # Cross-stage checks (a model bundle against the encoding stage before it, ...).
-    for name in used:
-        hook = getattr(stages[name].cls, "check_pipeline", None)
-        if hook is not None:
-            try:
-                hook(stages[name], pipeline)
-            except ValueError as exc:
-                raise ConfigError(f"{name}: {exc}") from None
-    return pipeline
+    check_inputs(graph, stages)
+    return PipelineConfig(graph=graph, stages=stages, raw=raw)
 
 
 def _graph_problems(graph: GraphConfig) -> list[str]:
@@ -323,7 +315,7 @@ def check_fields(graph: GraphConfig, stages: dict[str, StageSpec]) -> None:
         try:
             return declared_reads(spec.cls, spec.config)
         except BundleError:
-            return ()  # the stage's own check (check_pipeline) names what is wrong with its bundle
+            return ()  # the stage's own check (check_inputs) names what is wrong with its bundle
 
     src = stages[graph.source]
     have = set(declared_writes(src.cls, src.config))
@@ -339,6 +331,25 @@ def check_fields(graph: GraphConfig, stages: dict[str, StageSpec]) -> None:
                                   f"the source '{graph.source}' nor a stage before it writes{hint}")
         if (key, name) in chain:
             have |= set(declared_writes(stages[name].cls, stages[name].config))
+
+
+def check_inputs(graph: GraphConfig, stages: dict[str, StageSpec]) -> None:
+    """Each reader's ``check_inputs`` against the declared facts of the fields written before it
+    (edge.stage: ``facts`` / ``check_inputs``), in chain order; sinks see the whole chain's."""
+    from .stage import declared_facts
+
+    facts: dict[str, dict] = {}
+    for name in [graph.source] + graph.stages + graph.sinks:
+        spec = stages[name]
+        hook = getattr(spec.cls, "check_inputs", None)
+        if hook is not None:
+            try:
+                hook(spec.config, dict(facts))
+            except ValueError as exc:
+                raise ConfigError(f"{name}: {exc}") from None
+        if name not in graph.sinks:
+            for field_name, held in declared_facts(spec.cls, spec.config).items():
+                facts[field_name] = {"stage": name, **held}
 
 
 def _writes_any(kind: str, fields: tuple[str, ...]) -> bool:

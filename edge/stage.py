@@ -13,6 +13,11 @@ the runner builds the edges from them):
   ``WRITES``: the Frame fields it fills in. A stage whose needs depend on its settings
   defines ``reads(config)`` / ``writes(config)`` instead. A chain in which a stage reads a
   field no earlier stage writes is a config error;
+- ``facts(config)``: what the fields it writes hold, as ``{field: {key: value}}`` (the hha stage: its
+  encoding and ranges, or the bundle it takes them from); ``check_inputs(config, facts)``: a reader's
+  check of those facts, given ``{field: facts}`` for the fields written before it, each with the key
+  ``stage`` naming the writer. A ValueError is a config error of the reader. So a stage checks what
+  it is fed without reading another stage's settings;
 - sources: ``live`` (delivers at capture pace: the newest frame wins at the chain's entry);
 - sinks: ``input`` (an InputPolicy for its own mailbox) and ``background`` (its thread runs
   at a lower priority).
@@ -66,6 +71,12 @@ def declared_writes(cls, config) -> tuple[str, ...]:
     """What a kind fills in, for these settings."""
     fn = getattr(cls, "writes", None)
     return tuple(fn(config)) if fn is not None else tuple(getattr(cls, "WRITES", ()))
+
+
+def declared_facts(cls, config) -> dict[str, dict]:
+    """What the fields a kind writes hold, for these settings (empty when it declares nothing)."""
+    fn = getattr(cls, "facts", None)
+    return dict(fn(config)) if fn is not None else {}
 
 
 def input_policy(sink) -> InputPolicy | None:

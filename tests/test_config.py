@@ -162,3 +162,20 @@ png_levl = 3
     one.write_text(GOOD.replace('png_level = 3', 'png_level = "3"'))
     p = arborseg("validate", one)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "copy.png_level" in p.stderr
+
+
+def test_declared_facts_describe_only_fields_the_kind_writes():
+    from edge.registry import KINDS, resolve
+    from edge.stage import declared_facts, declared_writes
+
+    seen = 0
+    for kind in KINDS:
+        cls = resolve(kind)
+        if getattr(cls, "facts", None) is None:
+            continue
+        cfg = cls.Config()
+        facts = declared_facts(cls, cfg)
+        assert set(facts) <= set(declared_writes(cls, cfg)), kind
+        assert all(isinstance(v, dict) and "stage" not in v for v in facts.values()), kind
+        seen += 1
+    assert seen >= 1  # the hha stage declares what frame.hha holds

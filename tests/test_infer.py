@@ -138,7 +138,7 @@ def test_class_table_mismatch_is_a_config_error(tmp_path):
 
     make_bundle(tmp_path / "m", depth_channels=0, classes=FOUR, k=4)
     text = f'[graph]\nsource = "scene"\nstages = ["infer"]\nsinks = ["null"]\n[infer]\nbundle = "{tmp_path / "m"}"\n'
-    with pytest.raises(ConfigError, match=r"^infer: .*model.json has classes tree4/v1 .* infer.classes is tree6/v1"):
+    with pytest.raises(ConfigError, match=r"^infer: .*model.json has classes tree4/v1 .* this stage's classes is tree6/v1"):
         load_config(text=text)
 
 

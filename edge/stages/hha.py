@@ -100,6 +100,13 @@ class HhaStage:
     READS = ("depth",)  # depth_clean when an earlier cleanup stage made it
     WRITES = ("hha",)
 
+    @staticmethod
+    def facts(config: HhaConfig) -> dict[str, dict]:
+        """frame.hha holds the bundle's encoding and ranges, or the ones configured here."""
+        if config.bundle:
+            return {"hha": {"bundle": config.bundle}}
+        return {"hha": {"encoding": config.encoding, "ranges": config.ranges().to_dict()}}
+
     def __init__(self, config: HhaConfig) -> None:
         self.cfg = config
 

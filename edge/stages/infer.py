@@ -68,31 +68,26 @@ class InferenceStage:
         self.self_test = None
 
     @staticmethod
-    def check_pipeline(spec, pipeline) -> None:
-        """At config time: the bundle must exist, match the class table and the hha stage's encoding."""
-        b = load_bundle(spec.config.bundle)
-        want = TABLES[spec.config.classes]
+    def check_inputs(config: InferConfig, facts: dict[str, dict]) -> None:
+        """At config time: the bundle exists and has the configured class table, and the HHA it is
+        fed has the encoding and ranges it was trained on."""
+        b = load_bundle(config.bundle)
+        want = TABLES[config.classes]
         if b.classes.id != want.id or tuple(b.classes.names) != want.names:
             raise BundleError(f"{b.path}/model.json has classes {b.classes.id} {list(b.classes.names)}; "
-                              f"{spec.name}.classes is {want.id} {list(want.names)}")
-        chain = pipeline.graph.stages
-        before = chain[: chain.index(spec.name)] if spec.name in chain else []
-        hha = [pipeline.spec(n) for n in before if pipeline.spec(n).kind == "hha"]
-        if b.depth is not None and hha:
-            h = hha[-1]
-            if getattr(h.config, "bundle", ""):
-                return  # the hha stage reads encoding and ranges from a bundle itself
-            enc = getattr(h.config, "encoding", None)
-            if enc is not None and enc != b.depth_encoding:
-                raise BundleError(f"{h.name}.encoding is {enc!r}, but {b.path}/model.json wants depth "
-                                  f"encoding {b.depth_encoding!r} (or set {h.name}.bundle)")
-            ranges = getattr(h.config, "ranges", None)
-            if b.depth_ranges is not None and ranges is not None:
-                mine = ranges().to_dict()
-                theirs = {k: float(v) for k, v in b.depth_ranges.items()}
-                if mine != theirs:
-                    raise BundleError(f"{h.name} ranges {mine} differ from the training ranges in "
-                                      f"{b.path}/model.json {theirs} (set {h.name}.bundle to use the model's)")
+                              f"this stage's classes is {want.id} {list(want.names)}")
+        hha = facts.get("hha")
+        if b.depth is None or hha is None or "bundle" in hha:
+            return  # an hha stage that reads a bundle takes its encoding and ranges from it
+        writer = hha["stage"]
+        if hha.get("encoding") not in (None, b.depth_encoding):
+            raise BundleError(f"{writer}.encoding is {hha['encoding']!r}, but {b.path}/model.json wants depth "
+                              f"encoding {b.depth_encoding!r} (or set {writer}.bundle)")
+        if b.depth_ranges is not None and hha.get("ranges") is not None:
+            theirs = {k: float(v) for k, v in b.depth_ranges.items()}
+            if hha["ranges"] != theirs:
+                raise BundleError(f"{writer} ranges {hha['ranges']} differ from the training ranges in "
+                                  f"{b.path}/model.json {theirs} (set {writer}.bundle to use the model's)")
 
     def open(self, ctx: StageContext) -> None:
         from ..infer.session import create_session
