@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass
 
 from ..frame import Frame
+from ..pacing import ReplayPacer
 from ..recording import open_recording
 from ..stage import StageContext
 
@@ -44,7 +44,6 @@ class RecordedConfig:
 
 
 #: the nominal frame period a cut timestamp gap is replaced by
-GAP_PERIOD_S = 1 / 30
 #: decoded frames a looped replay keeps (64 MB: about 150 frames at 256x212, 40 at 512x424)
 LOOP_KEEP_BYTES = 64 * 2**20
 
@@ -80,10 +79,7 @@ class RecordedSource:
         self.index = -1
         self._seq = 0
         self._bad_seen = len(self.reader.bad)
-        self._t0_rec: int | None = None
-        self._t0_host = 0
-        self._last_rec = 0
-        self._last_due = 0
+        self._pacer = ReplayPacer(self.cfg.speed, self.cfg.max_gap_s, ctx.count, self._stop)
         self._bad_logged: set[int] = set()
         self._loaded: dict[int, object] = {}
         self._loaded_bytes = 0
@@ -103,7 +99,7 @@ class RecordedSource:
                 if not self.cfg.loop or len(r) == 0:
                     return None
                 self._i = 0
-                self._t0_rec = None
+                self._pacer.restart()
             i = self._i
             self._i += 1
             self.index = i
@@ -124,7 +120,7 @@ class RecordedSource:
             break
         f = rec.frame
         if self.cfg.rate == "realtime":
-            self._pace(f.t_wall_ns)
+            self._pacer.wait(f.t_wall_ns)
         out = Frame.create(
             seq=self._seq,
             source_id=f.source_id,
@@ -151,24 +147,6 @@ class RecordedSource:
                 self._loaded[i] = rec
                 self._loaded_bytes += size
         return rec
-
-    def _pace(self, t_rec_ns: int) -> None:
-        """Sleep until the recorded time of this frame (scaled by speed) has passed since the
-        first; a gap longer than max_gap_s or a step back in time (a clock jump, a paused capture)
-        is cut to one frame period and counted, and a stop request ends the wait at once."""
-        if self._t0_rec is None:
-            self._t0_rec, self._t0_host = t_rec_ns, time.monotonic_ns()
-        else:
-            step = (t_rec_ns - self._last_rec) / self.cfg.speed / 1e9
-            if step > self.cfg.max_gap_s or step < 0:
-                self.ctx.count("timestamp_gaps", 1)
-                self._t0_rec, self._t0_host = t_rec_ns, self._last_due + int(GAP_PERIOD_S * 1e9)
-        self._last_rec = t_rec_ns
-        due = self._t0_host + (t_rec_ns - self._t0_rec) / self.cfg.speed
-        self._last_due = int(due)
-        delay = (due - time.monotonic_ns()) / 1e9
-        if delay > 0:
-            self._stop.wait(delay)
 
     def interrupt(self) -> None:
         """The graph is stopping: end a pacing wait now."""

@@ -7,15 +7,13 @@ a depth image within max_dt is counted (unpaired_frames); a bag without one good
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass
 
 from ..frame import Frame
+from ..pacing import ReplayPacer
 from ..recording.codec import RecordingError
 from ..stage import StageContext
 
-#: the nominal frame period a cut timestamp gap is replaced by
-GAP_PERIOD_S = 1 / 30
 PRESET_NAMES = ("realsense", "oak", "zed")
 
 
@@ -105,10 +103,7 @@ class RosbagSource:
         self._frames = None
         self._seq = 0
         self._emitted_this_pass = 0
-        self._t0_rec: int | None = None
-        self._t0_host = 0
-        self._last_rec = 0
-        self._last_due = 0
+        self._pacer = ReplayPacer(self.cfg.speed, self.cfg.max_gap_s, ctx.count, self._stop)
         self._report_bad()
         self._stop.clear()
 
@@ -128,7 +123,7 @@ class RosbagSource:
             if self._frames is None:
                 self._frames = iter(self.reader)
                 self._emitted_this_pass = 0
-                self._t0_rec = None
+                self._pacer.restart()
             f = next(self._frames, None)
             self._report_bad()
             if f is None:
@@ -140,29 +135,12 @@ class RosbagSource:
                 continue
             self._emitted_this_pass += 1
             if self.cfg.rate == "realtime":
-                self._pace(f.t_wall_ns)
+                self._pacer.wait(f.t_wall_ns)
             out = Frame.create(seq=self._seq, source_id=f.source_id, intrinsics=f.intrinsics, rgb=f.rgb,
                                depth=f.depth, t_wall_ns=f.t_wall_ns)
             self._seq += 1
             return out
         return None
-
-    def _pace(self, t_rec_ns: int) -> None:
-        """Sleep until this frame's stamp (scaled by speed) has passed since the first; a jump longer
-        than max_gap_s or a step back is cut to one frame period and counted (timestamp_gaps)."""
-        if self._t0_rec is None:
-            self._t0_rec, self._t0_host = t_rec_ns, time.monotonic_ns()
-        else:
-            step = (t_rec_ns - self._last_rec) / self.cfg.speed / 1e9
-            if step > self.cfg.max_gap_s or step < 0:
-                self.ctx.count("timestamp_gaps", 1)
-                self._t0_rec, self._t0_host = t_rec_ns, self._last_due + int(GAP_PERIOD_S * 1e9)
-        self._last_rec = t_rec_ns
-        due = self._t0_host + (t_rec_ns - self._t0_rec) / self.cfg.speed
-        self._last_due = int(due)
-        delay = (due - time.monotonic_ns()) / 1e9
-        if delay > 0:
-            self._stop.wait(delay)
 
     def interrupt(self) -> None:
         """The graph is stopping: end a pacing wait now."""
