@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = ROOT / "models" / "default"
 
 
+@pytest.mark.slow
 def test_fast_variants_cost_less_and_keep_the_output_size():
     from training.models import count_parameters
 
@@ -123,6 +124,7 @@ def test_recovered_model_predicts_what_the_bundle_predicts(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(seeded.state_dict().values(), model.state_dict().values()))
 
 
+@pytest.mark.slow
 def test_recover_names_a_folder_that_is_not_a_bundle(tmp_path):
     import subprocess
     import sys

@@ -17,6 +17,7 @@ names then map to modules exactly.
 """
 from __future__ import annotations
 
+import io
 import json
 import tempfile
 from pathlib import Path
@@ -24,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+
+from edge.atomic import atomic_write
 
 from . import models
 
@@ -165,8 +168,8 @@ def model_from_bundle(bundle_dir: str | Path) -> tuple[nn.Module, dict]:
             if tuple(weight.shape) != tuple(conv.weight.shape):
                 raise ValueError(f"{bundle_dir / 'model.onnx'}: {node} has weight shape {weight.shape}, "
                                  f"the architecture's {name} {tuple(conv.weight.shape)}")
-            conv.weight.copy_(torch.from_numpy(weight))
-            b = torch.from_numpy(bias) if bias is not None else None
+            conv.weight.copy_(torch.from_numpy(np.array(weight)))
+            b = torch.from_numpy(np.array(bias)) if bias is not None else None
             if bn_after[name] is not None:
                 _identity_bn(bn_after[name], b)
             elif conv.bias is not None:
@@ -181,9 +184,6 @@ def write_init(bundle_dir: str | Path, out: str | Path) -> dict:
     model, bundle = model_from_bundle(bundle_dir)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    from edge.atomic import atomic_write
-
-    import io
     buf = io.BytesIO()
     torch.save({"model": model.state_dict(), "meta": {"spec": bundle["architecture"]["spec"],
                                                       "recovered_from": str(bundle_dir)}}, buf)
