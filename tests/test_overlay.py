@@ -4,7 +4,7 @@ import numpy as np
 from edge.classes import SIX
 from edge.stage import StageContext
 from edge.stages.overlay import OverlayConfig, OverlaySink
-from edge.zenoh.render import overlay
+from edge.drawing import overlay
 
 
 def test_overlay_sink_writes_rate_limited_panels(tmp_path, frame_factory):
@@ -22,4 +22,18 @@ def test_overlay_sink_writes_rate_limited_panels(tmp_path, frame_factory):
     img = cv2.cvtColor(cv2.imread(str(tmp_path / "o" / "000009.png")), cv2.COLOR_BGR2RGB)
     f = frame_factory(9)
     expect = np.concatenate([overlay(f.rgb, np.roll(f.gt_labels, 1, axis=1), SIX, 0.5), overlay(f.rgb, f.gt_labels, SIX, 0.5)], 1)
-    assert img.shape == (48, 128, 3) and np.array_equal(img, expect)
+    # the two overlays under their captions, the class legend below them
+    from edge.drawing import CAPTION_PX, LEGEND_ROW_PX, legend_layout
+
+    layout = legend_layout(SIX, 128)
+    rows = 1 + max(r for _, _, r in layout)
+    assert img.shape == (CAPTION_PX + 48 + rows * LEGEND_ROW_PX, 128, 3)
+    assert np.array_equal(img[CAPTION_PX:CAPTION_PX + 48], expect)
+    caption = img[:CAPTION_PX]
+    assert caption.max() > 200 and np.median(caption) < 60  # light text on a dark bar
+    assert caption[:, :64].max() > 200 and caption[:, 64:].max() > 200  # both panels named
+    legend = img[CAPTION_PX + 48:]
+    assert len(layout) == len(SIX.names) and rows >= 2  # six names do not fit on one 128 px row
+    for cid, x, row in layout:
+        y = row * LEGEND_ROW_PX + LEGEND_ROW_PX // 2
+        assert legend[y, x + 5].tolist() == list(SIX.palette[cid]), SIX.names[cid]

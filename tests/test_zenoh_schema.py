@@ -10,6 +10,7 @@ import pytest
 
 from conftest import PY, ROOT
 from edge.classes import SIX
+from edge.drawing import overlay
 from edge.zenoh import render, schema
 from edge.zenoh.session import SessionSettings, config_entries
 from edge.zenoh.stats import StatsWindow
@@ -55,10 +56,10 @@ def test_masked_depth_removes_leaves_and_invalid_depth_in_millimetres():
 def test_overlay_blends_class_colours_and_keeps_void():
     rgb = np.full((2, 2, 3), 100, np.uint8)
     labels = np.array([[5, 1], [255, 0]], np.uint8)
-    out = render.overlay(rgb, labels, SIX, alpha=0.5)
+    out = overlay(rgb, labels, SIX, alpha=0.5)
     assert out[0, 0].tolist() == [round((100 + 34) / 2), round((100 + 139) / 2), round((100 + 34) / 2)]
     assert out[1, 0].tolist() == [100, 100, 100]
-    assert render.overlay(rgb, labels, SIX, alpha=1.0)[0, 1].tolist() == list(SIX.palette[1])
+    assert overlay(rgb, labels, SIX, alpha=1.0)[0, 1].tolist() == list(SIX.palette[1])
 
 
 def test_class_fractions_count_pixels_per_class():

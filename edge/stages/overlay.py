@@ -1,4 +1,5 @@
-"""Sink 'overlay': writes overlay images (colour + predicted classes) for people to look at.
+"""Sink 'overlay': writes overlay images (colour + predicted classes, captioned, with the class legend)
+for people to look at.
 
 Rate-limited (an image every ``period_s`` seconds of capture time), written atomically,
 and with ground truth beside the prediction when the frame carries it.
@@ -13,9 +14,10 @@ import numpy as np
 
 from ..atomic import atomic_write
 from ..classes import TABLES
+from ..drawing import captioned, legend, overlay
 from ..frame import Frame
 from ..stage import NEWEST, StageContext
-from ..zenoh.render import overlay
+
 
 
 @dataclass
@@ -47,15 +49,17 @@ class OverlayConfig:
 
 
 def overlay_panel(frame: Frame, table, alpha: float) -> np.ndarray | None:
-    """RGB panel: prediction overlay, plus the ground-truth overlay beside it when known."""
+    """RGB picture: the prediction overlay, and the ground-truth overlay beside it when known, each
+    under a caption, above the class legend."""
     if frame.labels is None and frame.gt_labels is None:
         return None
     panels = []
     if frame.labels is not None:
-        panels.append(overlay(frame.rgb, frame.labels, table, alpha))
+        panels.append(captioned(overlay(frame.rgb, frame.labels, table, alpha), f"prediction  #{frame.seq}"))
     if frame.gt_labels is not None:
-        panels.append(overlay(frame.rgb, frame.gt_labels, table, alpha))
-    return np.concatenate(panels, axis=1)
+        panels.append(captioned(overlay(frame.rgb, frame.gt_labels, table, alpha), "ground truth"))
+    row = np.concatenate(panels, axis=1)
+    return np.concatenate([row, legend(table, row.shape[1])], axis=0)
 
 
 class OverlaySink:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..classes import TABLES
+from ..drawing import overlay
 from ..frame import Frame
 from ..stage import NEWEST, StageContext
 from . import render, schema
@@ -226,7 +227,7 @@ class ZenohPublisherSink:
             depth = frame.best_depth
             payload = schema.encode_depth_mm(render.masked_depth_mm(depth, labels, (self.leaf,)), c.png_level)
         elif stream == schema.OVERLAY:
-            payload = schema.encode_jpeg(render.overlay(frame.rgb, labels, self.table, c.overlay_alpha),
+            payload = schema.encode_jpeg(overlay(frame.rgb, labels, self.table, c.overlay_alpha),
                                          c.overlay_quality)
         elif stream == schema.COLOR:
             if frame.rgb.shape[:2] != labels.shape:

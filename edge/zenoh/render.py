@@ -1,7 +1,6 @@
 """Pure numpy: what the publisher derives from a frame before it encodes anything."""
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from ..classes import ClassTable
@@ -30,18 +29,6 @@ def masked_depth_mm(depth_m: np.ndarray, labels: np.ndarray, remove: tuple[int, 
         out = d.astype(np.uint16)
     out *= keep  # whole-array passes: ~10x faster than gathering the kept pixels
     return out
-
-
-def overlay(rgb: np.ndarray, labels: np.ndarray, table: ClassTable, alpha: float = 0.5) -> np.ndarray:
-    """RGB image with the class colours blended in at ``alpha`` (void pixels keep the image)."""
-    if rgb.shape[:2] != labels.shape:
-        raise ValueError(f"overlay: rgb is {rgb.shape[:2]} but labels are {labels.shape} (HxW must match)")
-    rgb = np.ascontiguousarray(rgb)
-    mixed = cv2.addWeighted(rgb, 1.0 - alpha, table.colorize(labels), alpha, 0.0)  # uint8, rounded, saturated
-    void = labels >= len(table.names)
-    if void.any():  # a model's labels never are; ground truth may be
-        np.copyto(mixed, rgb, where=void[..., None])
-    return mixed
 
 
 def class_fractions(labels: np.ndarray, table: ClassTable) -> dict[str, float]:
