@@ -246,3 +246,36 @@ def test_a_clear_view_is_sent_as_max_plus_one_by_default():
     blind = Frame.create(seq=2, source_id="t", intrinsics=intr, rgb=np.zeros((48, 64, 3), np.uint8),
                          depth=np.full((48, 64), np.nan, np.float32), t_capture_ns=10**9).derive(labels=leaf)
     assert sink.obstacle_message(blind) is None and counts["nothing_seen"] == 1
+
+
+def test_message_builders_encode_what_the_autopilot_decodes():
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from edge.mavlink import messages
+    from edge.mavlink.obstacle import ObstacleDistance
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER)
+    parser = mavlink2.MAVLink(None)
+
+    def roundtrip(build):
+        return parser.decode(bytearray(build(mav).pack(mav)))
+
+    hb = roundtrip(messages.heartbeat())
+    assert hb.get_type() == "HEARTBEAT" and hb.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+    assert hb.autopilot == mavlink2.MAV_AUTOPILOT_INVALID and hb.system_status == mavlink2.MAV_STATE_ACTIVE
+    dists = [150] * 24 + [65535] * 48
+    od = roundtrip(messages.obstacle_distance(ObstacleDistance(
+        time_usec=123, sensor_type=0, distances=dists, increment=3, min_distance=20, max_distance=800,
+        increment_f=2.5, angle_offset=-30.0, frame=mavlink2.MAV_FRAME_BODY_FRD)))
+    assert od.get_type() == "OBSTACLE_DISTANCE" and list(od.distances) == dists
+    assert (od.min_distance, od.max_distance, od.angle_offset, od.frame) == (20, 800, -30.0, mavlink2.MAV_FRAME_BODY_FRD)
+    ds = roundtrip(messages.distance_sensor(2**32 + 5, 20, 800, 333, 0.5, 0.25))
+    assert (ds.time_boot_ms, ds.current_distance, ds.orientation) == (5, 333, mavlink2.MAV_SENSOR_ROTATION_NONE)
+    nv = roundtrip(messages.named_value_float(7, b"leaf_frac", 0.25))
+    assert nv.name == "leaf_frac" and nv.value == 0.25
+    tu = roundtrip(messages.tunnel(1, 2, 42, b"\x01\x02\x03"))
+    assert (tu.payload_length, list(tu.payload[:4]), len(tu.payload)) == (3, [1, 2, 3, 0], 128)
+    with pytest.raises(ValueError, match="at most 128"):
+        messages.tunnel(1, 2, 42, bytes(129))
+    with pytest.raises(ValueError, match="at most 10 bytes"):
+        messages.named_value_float(0, b"much_too_long", 1.0)

@@ -22,13 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from ..frame import Frame
+from ..mavlink import messages
+from ..mavlink.messages import MAV_DISTANCE_SENSOR_LASER
 from ..stage import NEWEST, StageContext
 
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
-MAV_DISTANCE_SENSOR_LASER = 0
-MAV_SENSOR_ROTATION_NONE = 0
 HEARTBEAT_PERIOD_S = 1.0
 #: the sender looks at the link (and for a frame) at least this often
 SENDER_POLL_S = 0.1
@@ -201,8 +198,7 @@ class MavlinkSink:
     def _heartbeat_loop(self) -> None:
         next_t = time.monotonic()
         while not self._stop.is_set():
-            ok = self.link.send("HEARTBEAT", lambda mav: mav.heartbeat_encode(
-                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
+            ok = self.link.send("HEARTBEAT", messages.heartbeat())
             if ok:
                 self.ctx.count("heartbeat_sent", 1)
                 self.sent_ns["HEARTBEAT"].append(time.monotonic_ns())
@@ -306,10 +302,7 @@ class MavlinkSink:
             self.ctx.count("rule_violations", 1)
             self.ctx.log.error("mavlink: OBSTACLE_DISTANCE not sent, it breaks ArduPilot's rules: %s", "; ".join(bad))
             return
-        m = msg
-        if self.link.send("OBSTACLE_DISTANCE", lambda mav: mav.obstacle_distance_encode(
-                m.time_usec, m.sensor_type, m.distances, m.increment, m.min_distance, m.max_distance,
-                m.increment_f, m.angle_offset, m.frame)):
+        if self.link.send("OBSTACLE_DISTANCE", messages.obstacle_distance(msg)):
             self.ctx.count("obstacle_distance_sent", 1)
             self._sent("OBSTACLE_DISTANCE", frame)
         if self.cfg.distance_sensor:
@@ -325,10 +318,9 @@ class MavlinkSink:
         r0, r1 = band_rows(intr.height, tuple(self.cfg.band))
         vfov = math.atan((r1 - 0.5 - intr.cy) / intr.fy) - math.atan((r0 - 0.5 - intr.cy) / intr.fy)
         hfov = math.radians(msg.increment_f)
-        t_ms = (frame.t_capture_ns // 1_000_000) & 0xFFFFFFFF
-        if self.link.send("DISTANCE_SENSOR", lambda mav: mav.distance_sensor_encode(
-                t_ms, msg.min_distance, msg.max_distance, msg.distances[j], MAV_DISTANCE_SENSOR_LASER, 0,
-                MAV_SENSOR_ROTATION_NONE, 255, hfov, vfov)):
+        t_ms = frame.t_capture_ns // 1_000_000
+        if self.link.send("DISTANCE_SENSOR", messages.distance_sensor(t_ms, msg.min_distance, msg.max_distance,
+                                                                      msg.distances[j], hfov, vfov)):
             self.ctx.count("distance_sensor_sent", 1)
 
     def _send_fractions(self, frame: Frame) -> None:
@@ -341,15 +333,15 @@ class MavlinkSink:
         leaf_frac, wood_frac = frame_fractions(labels, wood, leaf)
         if math.isnan(leaf_frac):
             return
-        t_ms = (frame.t_capture_ns // 1_000_000) & 0xFFFFFFFF
-        ok = self.link.send("NAMED_VALUE_FLOAT", lambda mav: mav.named_value_float_encode(t_ms, b"leaf_frac", leaf_frac))
-        ok = self.link.send("NAMED_VALUE_FLOAT", lambda mav: mav.named_value_float_encode(t_ms, b"wood_frac", wood_frac)) and ok
+        t_ms = frame.t_capture_ns // 1_000_000
+        ok = self.link.send("NAMED_VALUE_FLOAT", messages.named_value_float(t_ms, b"leaf_frac", leaf_frac))
+        ok = self.link.send("NAMED_VALUE_FLOAT", messages.named_value_float(t_ms, b"wood_frac", wood_frac)) and ok
         if ok:
             self.ctx.count("named_value_float_sent", 2)
             self._sent("NAMED_VALUE_FLOAT", frame)
 
     def _send_grid(self, frame: Frame) -> None:
-        from ..mavlink.leafgrid import PAYLOAD_TYPE, TUNNEL_MAX, encode, leaf_grid
+        from ..mavlink.leafgrid import PAYLOAD_TYPE, encode, leaf_grid
 
         _, labels = self._inputs(frame)
         if labels is None:
@@ -359,9 +351,8 @@ class MavlinkSink:
         c = self.cfg
         sent = 0
         for payload in encode(grid):
-            padded = list(payload) + [0] * (TUNNEL_MAX - len(payload))
-            if self.link.send("TUNNEL", lambda mav, p=padded, n=len(payload): mav.tunnel_encode(
-                    c.tunnel_target_system, c.tunnel_target_component, PAYLOAD_TYPE, n, p)):
+            if self.link.send("TUNNEL", messages.tunnel(c.tunnel_target_system, c.tunnel_target_component,
+                                                        PAYLOAD_TYPE, payload)):
                 sent += 1
         if sent:
             self.ctx.count("tunnel_sent", sent)
