@@ -108,7 +108,7 @@ def _experiment(args) -> int:
     out = Path(args.out or f"runs/experiment-{args.experiment}-{args.scale}")
     data = args.data
     if data is None:
-        return _fail("--data: the dataset to train on (e.g. /work/data/sim-v1), or 'toy'")
+        return _fail("--data: the dataset to train on (e.g. DATA/sim-v2, made by `arborseg sim generate`), or 'toy'")
     if data == "toy":
         from .toydata import make_toy_dataset
 
@@ -326,7 +326,7 @@ def register_recover(sub) -> None:
                                    "when the run that trained it is gone (training/recover.py). Fine-tune it "
                                    "with schedule.freeze_bn = true.")
     p.add_argument("bundle", help="the bundle folder (model.onnx + model.json)")
-    p.add_argument("--out", required=True, help="the state file to write (e.g. /work/runs/init/default.pt)")
+    p.add_argument("--out", required=True, help="the state file to write (e.g. RUNS/init/default.pt, outside the repository)")
     p.set_defaults(func=_recover)
 
 
