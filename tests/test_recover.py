@@ -71,16 +71,24 @@ def test_init_from_sums_a_3x3_fusion_into_a_1x1(tmp_path):
 
 def test_training_config_rejects_wrong_types():
     d = {"data": {"root": "x"}, "schedule": {"epochs": "3"}}
-    with pytest.raises(ValueError, match=r"^t: schedule\.epochs: expected an integer, got '3'$"):
+    with pytest.raises(ValueError, match=r"^t: schedule\.epochs: expected an integer, got str '3'$"):
         config_mod.from_dict(d, "t")
-    with pytest.raises(ValueError, match=r"schedule\.lr: expected a number, got '0\.01'"):
+    with pytest.raises(ValueError, match=r"schedule\.lr: expected a number, got str '0\.01'"):
         config_mod.from_dict({"data": {"root": "x"}, "schedule": {"lr": "0.01"}}, "t")
-    with pytest.raises(ValueError, match=r"model\.fine_head: expected true or false, got 1"):
+    with pytest.raises(ValueError, match=r"model\.fine_head: expected true or false, got int 1"):
         config_mod.from_dict({"data": {"root": "x"}, "model": {"fine_head": 1}}, "t")
-    with pytest.raises(ValueError, match=r"schedule\.epochs: expected an integer, got True"):
+    with pytest.raises(ValueError, match=r"schedule\.epochs: expected an integer, got bool True"):
         config_mod.from_dict({"data": {"root": "x"}, "schedule": {"epochs": True}}, "t")
     with pytest.raises(ValueError, match=r"model\.rgb_scale: expected 1\.0, or 0\.5 with model\.fine_head = true"):
         config_mod.from_dict({"data": {"root": "x"}, "model": {"rgb_scale": 0.5}}, "t")
+    # every mistake of a file at once, one line each, through the edge's schema reader
+    with pytest.raises(ValueError) as info:
+        config_mod.from_dict({"data": {"root": "x"}, "schedule": {"epochs": "3", "lr": "fast"},
+                              "model": {"bogus": 1}, "augment": {"jitter": 2.0}}, "t")
+    lines = str(info.value).splitlines()
+    assert len(lines) == 4 and all(line.startswith("t: ") for line in lines), lines
+    assert any("model.bogus: unknown key" in line for line in lines)
+    assert any("augment.jitter: expected 0 <= jitter < 1" in line for line in lines)
     cfg = config_mod.from_dict({"data": {"root": "x"}, "schedule": {"lr": 1}, "split": {"test_instances": ["4"]}}, "t")
     assert cfg.schedule.lr == 1.0 and isinstance(cfg.schedule.lr, float) and cfg.split.test_instances == ["4"]
 

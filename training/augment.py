@@ -24,9 +24,9 @@ class AugmentConfig:
 
     def validate(self) -> None:
         if not 0 < self.scale_min <= self.scale_max:
-            raise ValueError(f"augment.scale_min: need 0 < scale_min <= scale_max, got {self.scale_min}, {self.scale_max}")
+            raise ValueError(f"scale_min: need 0 < scale_min <= scale_max, got {self.scale_min}, {self.scale_max}")
         if not 0 <= self.jitter < 1:
-            raise ValueError(f"augment.jitter: expected 0 <= jitter < 1, got {self.jitter}")
+            raise ValueError(f"jitter: expected 0 <= jitter < 1, got {self.jitter}")
 
 
 def flip(rgb, enc, labels):

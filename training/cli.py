@@ -30,7 +30,9 @@ def _parse_set(items: list[str]) -> dict:
 
 
 def _fail(msg: str) -> int:
-    print(f"arborseg: error: {msg}", file=sys.stderr)
+    from edge.cli.common import error
+
+    error(msg)  # one error line per mistake
     return 2
 
 

@@ -158,53 +158,43 @@ class TrainConfig:
         for k in ("lr", "lr_depth", "lr_rgb_encoder", "lr_rest"):
             if getattr(s, k) < 0:
                 raise ValueError(f"schedule.{k}: must be >= 0, got {getattr(s, k)}")
-        self.augment.validate()
+        try:
+            self.augment.validate()
+        except ValueError as exc:
+            raise ValueError(f"augment.{exc}") from None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-_TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+def _section(cls, data, name: str):
+    """One [section], through the edge's schema reader (edge.config.build_dataclass): every key
+    checked against the dataclass's type hints, unknown keys named, all mistakes at once."""
+    from edge.config import ConfigError, build_dataclass
 
-
-def _check_type(value, default, key: str) -> None:
-    """A value must have its default's type (an int where a float is expected is fine):
-    epochs = "3" or lr = "0.01" is an error naming the key, not a string that fails later."""
-    kind = type(default)
-    if kind not in _TYPE_NAMES:
-        return
-    ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
-    if kind is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not ok:
-        raise ValueError(f"{key}: expected {_TYPE_NAMES[kind]}, got {value!r}")
-
-
-def _section(cls, data: dict, name: str, where: str):
-    fields = {f.name: f for f in dataclasses.fields(cls)}
     if not isinstance(data, dict):
-        raise ValueError(f"{where}: [{name}]: expected a table of keys, got {data!r}")
-    defaults = cls()
-    for k, v in data.items():
-        if k not in fields:
-            raise ValueError(f"{where}: {name}.{k}: unknown key; known: {', '.join(sorted(fields))}")
-        if "|" in str(fields[k].type):
-            continue  # a union (test_instances: a name or a list) is checked by its section
-        try:
-            _check_type(v, getattr(defaults, k), f"{name}.{k}")
-        except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from None
-    return cls(**{k: (float(v) if isinstance(getattr(defaults, k), float) else v) for k, v in data.items()})
+        raise ConfigError(f"[{name}]: expected a table of keys, got {data!r}")
+    return build_dataclass(name, cls, data)
 
 
 def from_dict(d: dict, where: str = "config") -> TrainConfig:
     sections = {f.name: f.type for f in dataclasses.fields(TrainConfig)}
     types = {"run": RunSection, "data": DataSection, "split": SplitConfig, "model": ModelSection,
              "augment": AugmentConfig, "schedule": ScheduleSection}
+    from edge.config import ConfigError
+
     for k in d:
         if k not in sections:
             raise ValueError(f"{where}: [{k}]: unknown section; known: {', '.join(sections)}")
-    cfg = TrainConfig(**{k: _section(types[k], v, k, where) for k, v in d.items()})
+    built, problems = {}, []
+    for k, v in d.items():
+        try:
+            built[k] = _section(types[k], v, k)
+        except ConfigError as exc:
+            problems.extend(exc.messages)
+    if problems:
+        raise ValueError("\n".join(f"{where}: {m}" for m in problems))
+    cfg = TrainConfig(**built)
     try:
         cfg.validate()
     except ValueError as exc:
