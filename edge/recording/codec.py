@@ -38,21 +38,21 @@ def png16_to_depth(raw: np.ndarray, scale: float) -> np.ndarray:
 
 def encode_png(img: np.ndarray, level: int = 1) -> bytes:
     """RGB uint8 HxWx3, or single-channel uint8/uint16 HxW, to PNG bytes."""
-    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    # One row filter per kind of image instead of libpng's per-row search over all five (the
+    # search is most of the encode time), and Z_RLE: after the row filter an image is mostly runs
+    # of equal bytes, which run-length matching finds at once (docs/benchmarks.md, "PNG encoding"):
+    # - colour: Sub (each pixel minus its left neighbour), 0.42-0.60x the search's encode time at
+    #   0.95-1.07x its size on rendered trees and a camera photo;
+    # - label maps: Up, which turns every row that repeats the one above into zeros; 0.30-0.45x
+    #   the time, sizes within 3 %, and 28-50 % smaller than without Z_RLE;
+    # - depth: Paeth, which predicts its smooth gradients; 0.67-0.84x the time, within 3 %.
     if img.ndim == 3:
         img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
+        filt = cv2.IMWRITE_PNG_FILTER_SUB
     else:
-        # Z_RLE for label maps and depth: after PNG's row filters they are runs of equal bytes,
-        # which run-length matching finds at once: labels 28-50 % and depth 7-26 % smaller, and
-        # faster to encode (docs/benchmarks.md). Colour images gain nothing from it (+3 %).
-        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-        # One row filter instead of libpng's per-row search over all five (the search is most
-        # of the encode time and picks these anyway): label maps "up", which turns every row
-        # that repeats the one above into zeros; depth Paeth, which predicts its smooth
-        # gradients. Sizes within 3 % of the search's, encode 0.30-0.45x (labels) and
-        # 0.67-0.84x (depth) the time, sim trees and the bench scene (docs/benchmarks.md).
         filt = cv2.IMWRITE_PNG_FILTER_UP if img.dtype == np.uint8 else cv2.IMWRITE_PNG_FILTER_PAETH
-        params += [cv2.IMWRITE_PNG_FILTER, filt]
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level), cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+              cv2.IMWRITE_PNG_FILTER, filt]
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), params)
     if not ok:
         raise FrameError(f"PNG encoding failed for an array of {img.dtype} {img.shape}")
