@@ -153,6 +153,19 @@ def test_tensor_helpers():
     np.testing.assert_allclose(conf, np.e / (np.e + 2), rtol=1e-6)
 
 
+@pytest.mark.parametrize("channels", [1, 2, 3])
+def test_to_input_is_per_channel_scale_and_shift_in_nchw(channels):
+    rng = np.random.default_rng(channels)
+    img = rng.integers(0, 256, (5, 7, channels), np.uint8)
+    mean, std = rng.random(channels).tolist(), (rng.random(channels) + 0.1).tolist()
+    x = to_input(img if channels > 1 else img[..., 0], 7, 5, mean, std, scale=1 / 255)
+    mul = np.float32(1 / 255) / np.asarray(std, np.float32)
+    shift = np.asarray(mean, np.float32) / np.asarray(std, np.float32)
+    want = (img.astype(np.float32) * mul - shift).transpose(2, 0, 1)[None]
+    assert x.dtype == np.float32 and x.flags["C_CONTIGUOUS"] and x.shape == (1, channels, 5, 7)
+    assert np.array_equal(x, want)  # the same float32 arithmetic, bit for bit
+
+
 def test_argmax_channels_matches_numpy_ties_included():
     from edge.infer.tensors import argmax_channels
 
