@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from .registry import KINDS, resolve
+from .stage import declared
 
 
 class ConfigError(ValueError):
@@ -252,7 +253,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             for i, n in enumerate(lst):
                 if n not in stages:
                     continue  # its own error is already reported
-                r = getattr(stages[n].cls, "ROLE", None)
+                r = declared(stages[n].cls).role
                 key = "graph.source" if role == "source" else f"graph.{role}s[{i}]"
                 if r != role:
                     errors.add(f"{key}: '{n}' (kind {stages[n].kind}) is a {r}, not a {role}")
@@ -297,7 +298,8 @@ def _stage_spec(name: str, table: Any) -> StageSpec:
     if kind not in KINDS:
         raise ConfigError(f"{name}: unknown stage kind {kind!r} (known: {', '.join(sorted(KINDS))})")
     cls = resolve(kind)
-    return StageSpec(name=name, kind=kind, cls=cls, config=build_dataclass(name, cls.Config, table, ignore=("kind",)))
+    config = build_dataclass(name, declared(cls).config_class, table, ignore=("kind",))
+    return StageSpec(name=name, kind=kind, cls=cls, config=config)
 
 
 def _need_text(need) -> str:
@@ -308,17 +310,19 @@ def check_fields(graph: GraphConfig, stages: dict[str, StageSpec]) -> None:
     """Every Frame field a stage or sink declares it reads is written by the source or a stage
     before it (edge.stage: READS / WRITES)."""
     from .infer.bundle import BundleError
-    from .stage import declared_reads, declared_writes
 
     def reads(name: str):
         spec = stages[name]
         try:
-            return declared_reads(spec.cls, spec.config)
+            return declared(spec.cls).reads(spec.config)
         except BundleError:
             return ()  # the stage's own check (check_inputs) names what is wrong with its bundle
 
-    src = stages[graph.source]
-    have = set(declared_writes(src.cls, src.config))
+    def writes(name: str):
+        spec = stages[name]
+        return declared(spec.cls).writes(spec.config)
+
+    have = set(writes(graph.source))
     chain = [(f"graph.stages[{i}]", n) for i, n in enumerate(graph.stages)]
     sinks = [(f"graph.sinks[{i}]", n) for i, n in enumerate(graph.sinks)]
     for key, name in chain + sinks:
@@ -330,36 +334,31 @@ def check_fields(graph: GraphConfig, stages: dict[str, StageSpec]) -> None:
                 raise ConfigError(f"{key}: '{name}' (kind {stages[name].kind}) reads {_need_text(need)}, which neither "
                                   f"the source '{graph.source}' nor a stage before it writes{hint}")
         if (key, name) in chain:
-            have |= set(declared_writes(stages[name].cls, stages[name].config))
+            have |= set(writes(name))
 
 
 def check_inputs(graph: GraphConfig, stages: dict[str, StageSpec]) -> None:
     """Each reader's ``check_inputs`` against the declared facts of the fields written before it
     (edge.stage: ``facts`` / ``check_inputs``), in chain order; sinks see the whole chain's."""
-    from .stage import declared_facts
-
     facts: dict[str, dict] = {}
     for name in [graph.source] + graph.stages + graph.sinks:
         spec = stages[name]
-        hook = getattr(spec.cls, "check_inputs", None)
-        if hook is not None:
-            try:
-                hook(spec.config, dict(facts))
-            except ValueError as exc:
-                raise ConfigError(f"{name}: {exc}") from None
+        kind = declared(spec.cls)
+        try:
+            kind.check_inputs(spec.config, dict(facts))
+        except ValueError as exc:
+            raise ConfigError(f"{name}: {exc}") from None
         if name not in graph.sinks:
-            for field_name, held in declared_facts(spec.cls, spec.config).items():
+            for field_name, held in kind.facts(spec.config).items():
                 facts[field_name] = {"stage": name, **held}
 
 
 def _writes_any(kind: str, fields: tuple[str, ...]) -> bool:
-    from .stage import declared_writes
-
-    cls = resolve(kind)
-    if getattr(cls, "ROLE", None) != "stage":
+    d = declared(resolve(kind))
+    if d.role != "stage":
         return False
     try:
-        return bool(set(declared_writes(cls, cls.Config())) & set(fields))
+        return bool(set(d.writes(d.config_class())) & set(fields))
     except Exception:  # noqa: BLE001 - a kind whose defaults cannot be built writes nothing we can name
         return False
 
@@ -378,8 +377,8 @@ def instantiate(cfg: PipelineConfig):
     src_name, src = make(g.source)
     # A source with its own reconnect logic (oakd) is not wrapped twice under 'auto', nor is a
     # replay paced like a camera: its faults are errors in a file, not a device to reopen.
-    auto = (getattr(src, "live", False) and not getattr(src, "reconnects_itself", False)
-            and not getattr(src, "replay", False))
+    d = declared(src)
+    auto = d.live and not d.reconnects_itself and not d.replay
     if g.reopen == "always" or (g.reopen == "auto" and auto):
         src = ReopeningSource(src, ReopenPolicy(stall_s=g.stall_s, max_reopens=g.max_reopens))
     return Graph(

@@ -24,7 +24,7 @@ from typing import Callable
 from .frame import Frame
 from .mailbox import EOS, Mailbox
 from .metrics import GraphMetrics, latency_parts
-from .stage import Sink, Source, Stage, StageContext, input_policy, run_in_background
+from .stage import Sink, Source, Stage, StageContext, declared, run_in_background
 
 log = logging.getLogger("arborseg.runner")
 
@@ -97,15 +97,13 @@ class GraphRunner:
         if self._stop_source.is_set():
             self._abort.set()  # a second request: stop now
         self._stop_source.set()
-        interrupt = getattr(self.graph.source[1], "interrupt", None)
-        if interrupt is not None:
-            interrupt()
+        declared(self.graph.source[1]).interrupt()
 
     @property
     def policy(self) -> str:
         if self.opt.policy != "auto":
             return self.opt.policy
-        return "latest" if getattr(self.graph.source[1], "live", False) else "block"
+        return "latest" if declared(self.graph.source[1]).live else "block"
 
     def _fail(self, stage: str, exc: BaseException) -> None:
         """Record the first failure and stop the graph the graceful way: the source stops, and
@@ -116,12 +114,10 @@ class GraphRunner:
                 self._error = GraphError(stage, exc, traceback.format_exc())
                 log.error("stage '%s' failed: %s", stage, exc)
         self._stop_source.set()
-        interrupt = getattr(self.graph.source[1], "interrupt", None)
-        if interrupt is not None:
-            try:
-                interrupt()
-            except Exception as err:  # noqa: BLE001 - stopping must go on
-                log.debug("interrupting the source failed: %s", err)
+        try:
+            declared(self.graph.source[1]).interrupt()
+        except Exception as err:  # noqa: BLE001 - stopping must go on
+            log.debug("interrupting the source failed: %s", err)
 
     def _discard_until_end(self, inbox: Mailbox) -> None:
         """After a failure: keep taking (and dropping) what arrives, so no producer waits on a
@@ -259,9 +255,9 @@ class GraphRunner:
         gets the input policy it declares, so a slow sink never holds the chain and a lossless one
         queues on its own; a fast replay stays lossless everywhere, and an explicit graph.policy
         applies to every edge."""
-        declared = input_policy(sink)
-        if self.opt.policy == "auto" and policy == "latest" and declared is not None:
-            return Mailbox(f"->{name}", declared.capacity, declared.policy)
+        own = declared(sink).input
+        if self.opt.policy == "auto" and policy == "latest" and own is not None:
+            return Mailbox(f"->{name}", own.capacity, own.policy)
         return Mailbox(f"->{name}", capacity, policy)
 
     def _segments(self) -> list[list[int]]:
@@ -344,7 +340,7 @@ class GraphRunner:
         def sink_loop(j: int) -> None:
             name, sink = g.sinks[j]
             inbox = sink_in[j]
-            if getattr(sink, "background", False) and not run_in_background():
+            if declared(sink).background and not run_in_background():
                 log.debug("sink '%s': could not lower its thread's priority", name)
             try:
                 while True:

@@ -18,9 +18,15 @@ the runner builds the edges from them):
   check of those facts, given ``{field: facts}`` for the fields written before it, each with the key
   ``stage`` naming the writer. A ValueError is a config error of the reader. So a stage checks what
   it is fed without reading another stage's settings;
-- sources: ``live`` (delivers at capture pace: the newest frame wins at the chain's entry);
+- sources: ``live`` (delivers at capture pace: the newest frame wins at the chain's entry),
+  ``replay`` (plays a file: a fault there is an error to report, so ``graph.reopen = "auto"``
+  does not reopen it), ``reconnects_itself`` (reopens its own device, so it is not wrapped
+  again) and ``interrupt()`` (the graph is stopping: leave a blocking read now);
 - sinks: ``input`` (an InputPolicy for its own mailbox) and ``background`` (its thread runs
   at a lower priority).
+
+``declared(kind_or_stage)`` reads all of these, with the default of each one a kind leaves out;
+nothing else looks them up.
 """
 from __future__ import annotations
 
@@ -28,9 +34,10 @@ import logging
 import os
 import threading
 from dataclasses import dataclass, field
-from typing import Callable, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Callable, Protocol, runtime_checkable
 
-from .frame import Frame
+if TYPE_CHECKING:  # annotations only: edge.config reads the declarations without numpy
+    from .frame import Frame
 
 POLICIES = ("latest", "block")
 
@@ -61,27 +68,74 @@ BACKGROUND_NICE = 10
 Need = str | tuple[str, ...]
 
 
-def declared_reads(cls, config) -> tuple[Need, ...]:
-    """What a kind needs from the frame, for these settings."""
-    fn = getattr(cls, "reads", None)
-    return tuple(fn(config)) if fn is not None else tuple(getattr(cls, "READS", ()))
+def _no_fields(config) -> tuple:
+    return ()
 
 
-def declared_writes(cls, config) -> tuple[str, ...]:
-    """What a kind fills in, for these settings."""
-    fn = getattr(cls, "writes", None)
-    return tuple(fn(config)) if fn is not None else tuple(getattr(cls, "WRITES", ()))
+def _no_facts(config) -> dict[str, dict]:
+    return {}
 
 
-def declared_facts(cls, config) -> dict[str, dict]:
-    """What the fields a kind writes hold, for these settings (empty when it declares nothing)."""
-    fn = getattr(cls, "facts", None)
-    return dict(fn(config)) if fn is not None else {}
+def _accepts_anything(config, facts: dict[str, dict]) -> None:
+    return None
 
 
-def input_policy(sink) -> InputPolicy | None:
-    """The input policy a sink declares (attribute ``input``), or None for the graph's default."""
-    return getattr(sink, "input", None)
+def _nothing_to_interrupt() -> None:
+    return None
+
+
+@dataclass(frozen=True)
+class Declared:
+    """What a stage kind (the class) or a stage (an instance) declares, every omission replaced by
+    its default. ``reads``, ``writes`` and ``facts`` take the stage's settings; ``live`` and
+    ``interrupt`` are what the object given holds (a source may set ``live`` from its settings)."""
+
+    role: str | None = None
+    config_class: type | None = None
+    reads: Callable[[object], tuple[Need, ...]] = _no_fields
+    writes: Callable[[object], tuple[str, ...]] = _no_fields
+    facts: Callable[[object], dict[str, dict]] = _no_facts
+    #: ``check_inputs(config, facts)``: raises ValueError when what it is fed does not fit
+    check_inputs: Callable[[object, dict[str, dict]], None] = _accepts_anything
+    live: bool = False
+    replay: bool = False
+    reconnects_itself: bool = False
+    interrupt: Callable[[], None] = _nothing_to_interrupt
+    #: None: the graph's own policy for this sink's mailbox
+    input: InputPolicy | None = None
+    background: bool = False
+
+
+_DEFAULTS = Declared()
+
+
+def _per_config(obj, hook: str, constant: str) -> Callable[[object], tuple]:
+    """``hook(config)`` where the kind defines it, else its constant tuple (empty when absent)."""
+    fn = getattr(obj, hook, None)
+    if fn is not None:
+        return lambda config: tuple(fn(config))
+    value = tuple(getattr(obj, constant, ()))
+    return lambda config: value
+
+
+def declared(obj) -> Declared:
+    """The declarations of a stage kind or a stage object (see the module docstring)."""
+    facts = getattr(obj, "facts", None)
+    d = _DEFAULTS
+    return Declared(
+        role=getattr(obj, "ROLE", d.role),
+        config_class=getattr(obj, "Config", d.config_class),
+        reads=_per_config(obj, "reads", "READS"),
+        writes=_per_config(obj, "writes", "WRITES"),
+        facts=(lambda config: dict(facts(config))) if facts is not None else d.facts,
+        check_inputs=getattr(obj, "check_inputs", d.check_inputs),
+        live=bool(getattr(obj, "live", d.live)),
+        replay=bool(getattr(obj, "replay", d.replay)),
+        reconnects_itself=bool(getattr(obj, "reconnects_itself", d.reconnects_itself)),
+        interrupt=getattr(obj, "interrupt", d.interrupt),
+        input=getattr(obj, "input", d.input),
+        background=bool(getattr(obj, "background", d.background)),
+    )
 
 
 def run_in_background() -> bool:

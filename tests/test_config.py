@@ -90,21 +90,22 @@ def test_validate_cli(tmp_path):
 
 def test_every_kind_declares_its_role_config_and_frame_fields():
     from edge.registry import KINDS, resolve
-    from edge.stage import declared_reads, declared_writes
+    from edge.stage import declared
 
     for kind in KINDS:
         cls = resolve(kind)
-        assert cls.ROLE in ("source", "stage", "sink") and dataclasses.is_dataclass(cls.Config), kind
+        d = declared(cls)
+        assert d.role in ("source", "stage", "sink") and dataclasses.is_dataclass(d.config_class), kind
         has_reads = hasattr(cls, "READS") or hasattr(cls, "reads")
         has_writes = hasattr(cls, "WRITES") or hasattr(cls, "writes")
-        if cls.ROLE == "source":
-            assert has_writes and {"rgb", "depth"} <= set(declared_writes(cls, cls.Config())), kind
-        elif cls.ROLE == "stage":
+        if d.role == "source":
+            assert has_writes and {"rgb", "depth"} <= set(d.writes(d.config_class())), kind
+        elif d.role == "stage":
             assert has_reads and has_writes, kind
         else:
             assert has_reads, kind
         if kind != "infer":  # its needs depend on the bundle it names
-            assert isinstance(declared_reads(cls, cls.Config()), tuple)
+            assert isinstance(d.reads(d.config_class()), tuple)
 
 
 @pytest.mark.parametrize("overrides,needle", [
@@ -166,16 +167,74 @@ png_levl = 3
 
 def test_declared_facts_describe_only_fields_the_kind_writes():
     from edge.registry import KINDS, resolve
-    from edge.stage import declared_facts, declared_writes
+    from edge.stage import declared
 
     seen = 0
     for kind in KINDS:
-        cls = resolve(kind)
-        if getattr(cls, "facts", None) is None:
+        d = declared(resolve(kind))
+        cfg = d.config_class()
+        facts = d.facts(cfg)
+        if not facts:
             continue
-        cfg = cls.Config()
-        facts = declared_facts(cls, cfg)
-        assert set(facts) <= set(declared_writes(cls, cfg)), kind
+        assert set(facts) <= set(d.writes(cfg)), kind
         assert all(isinstance(v, dict) and "stage" not in v for v in facts.values()), kind
         seen += 1
     assert seen >= 1  # the hha stage declares what frame.hha holds
+
+
+def test_declared_fills_in_what_a_kind_leaves_out():
+    from edge.stage import NEWEST, declared
+
+    class Bare:
+        pass
+
+    d = declared(Bare)
+    assert (d.role, d.config_class, d.live, d.replay, d.reconnects_itself, d.input, d.background) == (
+        None, None, False, False, False, None, False)
+    assert d.reads(None) == () and d.writes(None) == () and d.facts(None) == {}
+    assert d.check_inputs(None, {"hha": {"stage": "hha"}}) is None and d.interrupt() is None
+
+    class Camera:
+        ROLE = "source"
+        WRITES = ["rgb", "depth"]
+
+        def __init__(self, live):
+            self.live, self.interrupted = live, False
+
+        def interrupt(self):
+            self.interrupted = True
+
+    cam = Camera(live=True)
+    d = declared(cam)
+    assert d.role == "source" and d.live and d.writes(None) == ("rgb", "depth")
+    d.interrupt()
+    assert cam.interrupted
+    assert declared(Camera).live is False  # set per instance, from its settings
+
+    class Hints:
+        input = NEWEST
+        background = True
+
+        @staticmethod
+        def reads(config):
+            return ["depth", ("labels", "gt_labels")] if config else ["labels"]
+
+    assert declared(Hints).reads(True) == ("depth", ("labels", "gt_labels")) and declared(Hints).reads(False) == ("labels",)
+    assert declared(Hints()).input is NEWEST and declared(Hints()).background is True
+
+
+@pytest.mark.parametrize("live,policy", [(False, "block"), (True, "latest")])
+def test_a_reopened_source_keeps_the_liveness_the_runner_reads(live, policy):
+    from edge.runner import Graph, GraphRunner
+    from edge.stages.null import NullConfig, NullSink
+    from edge.supervise import ReopeningSource
+
+    class Source:
+        ROLE = "source"
+
+        def __init__(self):
+            if live:
+                self.live = True
+
+    graph = Graph(source=("src", ReopeningSource(Source())), sinks=[("out", NullSink(NullConfig()))])
+    assert GraphRunner(graph).policy == policy

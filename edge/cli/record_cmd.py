@@ -1,6 +1,7 @@
 """`arborseg record`: record a source into the recording format."""
 from __future__ import annotations
 
+from ..stage import declared
 from .common import add_config_args, add_run_args, error, load_or_report, run_graph
 
 
@@ -27,7 +28,7 @@ def main(args) -> int:
     cfg = load_or_report(args.config, overrides)
     if cfg is None:
         return 2
-    if cfg.spec(args.source).cls.ROLE != "source":
+    if declared(cfg.spec(args.source).cls).role != "source":
         error(f"--source {args.source}: not a source")
         return 2
     return run_graph(cfg, args)
