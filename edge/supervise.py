@@ -15,8 +15,9 @@ import threading
 import time
 from dataclasses import dataclass
 
+from .backoff import Backoff
 from .frame import Frame
-from .stage import Source, StageContext, declared
+from .stage import Source, StageContext
 
 
 @dataclass
@@ -37,7 +38,7 @@ class ReopeningSource:
     def __init__(self, inner: Source, policy: ReopenPolicy | None = None) -> None:
         self.inner = inner
         self.policy = policy or ReopenPolicy()
-        self.live = declared(inner).live
+        self.live = getattr(inner, "live", False)
         self._reader: threading.Thread | None = None
         self._results: queue.Queue = queue.Queue(maxsize=1)
         self._want = threading.Event()
@@ -98,7 +99,7 @@ class ReopeningSource:
 
     def _reopen(self) -> None:
         t0 = time.monotonic()
-        delay = self.policy.backoff_initial_s
+        backoff = Backoff(self.policy.backoff_initial_s, self.policy.backoff_max_s)
         self._generation += 1  # abandon the current reader
         while not self._closing.is_set():
             if self.policy.max_reopens and self.reopens >= self.policy.max_reopens:
@@ -112,9 +113,9 @@ class ReopeningSource:
             try:
                 self.inner.open(self.ctx)
             except Exception as exc:  # noqa: BLE001
+                delay = backoff.next_delay()
                 self.ctx.log.warning("reopen failed (%s); next try in %.1f s", exc, delay)
                 self._closing.wait(delay)
-                delay = min(delay * 2, self.policy.backoff_max_s)
                 continue
             self._start_reader()
             self.ctx.count("gap_ms", int((time.monotonic() - t0) * 1000))
@@ -123,7 +124,9 @@ class ReopeningSource:
     def interrupt(self) -> None:
         """The graph is stopping: leave any read or reopen loop now."""
         self._closing.set()
-        declared(self.inner).interrupt()
+        inner = getattr(self.inner, "interrupt", None)
+        if inner is not None:
+            inner()
 
     def close(self) -> None:
         self._closing.set()

@@ -1,4 +1,4 @@
-"""Pure camera maths: device clock mapping, gravity low-pass and mounting, backoff, depth units."""
+"""Pure camera maths: device clock mapping, gravity low-pass and mounting, reconnect gaps, depth units."""
 import math
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 
 from edge.cameras.clock import DeviceClock, synced_capture_ns, timedelta_ns
 from edge.cameras.gravity import GravityFilter, gravity_from_mounting
-from edge.cameras.reconnect import Backoff, missed_frames
+from edge.cameras.reconnect import missed_frames
 from edge.cameras.units import depth_mm_to_m
 
 
@@ -96,14 +96,6 @@ def test_gravity_filter_low_passes_and_rotates():
 def test_gravity_filter_rejects_a_non_rotation():
     with pytest.raises(ValueError, match="rotation"):
         GravityFilter(rotation=np.diag([1.0, 1.0, 2.0]))
-
-
-def test_backoff_doubles_to_a_ceiling_and_resets():
-    b = Backoff(0.5, 3.0)
-    assert [b.next_delay() for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
-    assert b.attempts == 5
-    b.reset()
-    assert b.next_delay() == 0.5
 
 
 def test_missed_frames():

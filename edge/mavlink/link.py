@@ -21,6 +21,8 @@ import threading
 import time
 from typing import Any, Callable
 
+from ..backoff import Backoff
+
 #: connection string prefixes we accept; anything else must be a serial device path
 NETWORK_PREFIXES = ("udpout:", "udpin:", "udp:", "tcp:", "tcpin:")
 
@@ -87,12 +89,11 @@ class Endpoint:
         self._key = key
         self.count = count
         self.log = log
-        self.retry_min_s, self.retry_max_s = retry_min_s, retry_max_s
         self.write_timeout_s = write_timeout_s
         self._lock = threading.Lock()
         self._conn: Any = None
         self._next_try = 0.0
-        self._backoff = retry_min_s
+        self._backoff = Backoff(retry_min_s, retry_max_s)
         self.connected_once = False
         self.sent: dict[str, int] = {}
 
@@ -136,14 +137,14 @@ class Endpoint:
             if self.log:
                 self.log.info("mavlink: reconnected to %s", self.url)
         self.connected_once = True
-        self._backoff = self.retry_min_s
+        self._backoff.reset()
         return self._conn
 
     def _schedule_retry(self, why: str) -> None:
+        delay = self._backoff.next_delay()
         if self.log:
-            self.log.warning("mavlink: %s; retrying in %.2f s", why, self._backoff)
-        self._next_try = time.monotonic() + self._backoff
-        self._backoff = min(self._backoff * 2, self.retry_max_s)
+            self.log.warning("mavlink: %s; retrying in %.2f s", why, delay)
+        self._next_try = time.monotonic() + delay
 
     def _drop(self, why: str) -> None:
         self.count("link_lost", 1)

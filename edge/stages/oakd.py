@@ -100,7 +100,7 @@ class OakdSource:
     # -- lifecycle -----------------------------------------------------------------
     def open(self, ctx: StageContext) -> None:
         from ..cameras import oakd_device as dev
-        from ..cameras.reconnect import Backoff
+        from ..backoff import Backoff
 
         self.ctx = ctx
         self._seq = 0
