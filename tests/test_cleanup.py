@@ -81,6 +81,26 @@ def test_fast_equals_straightforward_baseline():
         assert np.allclose(a[~np.isnan(a)], b[~np.isnan(b)], rtol=0, atol=1e-6)
 
 
+def test_hole_fill_equals_whole_frame_filters():
+    from edge.depth.reference.cleanup import fill_small_holes_baseline
+
+    rng = np.random.default_rng(7)
+    d = (2 + rng.normal(0, 0.01, (70, 90))).astype(np.float32)
+    d[:, 45:] += 3  # an edge: holes across it stay holes
+    d[rng.random(d.shape) < 0.08] = np.nan  # specks, at the border too
+    d[30:33, 10:14] = np.nan  # 12 px: filled
+    d[50:56, 60:66] = np.nan  # 36 px: too big
+    d[10:13, 44:47] = np.nan  # across the edge
+    for max_px, radius, rel in ((16, 3, 0.05), (4, 1, 0.05), (40, 2, 2.0)):
+        a, b = fill_small_holes(d, max_px, radius, rel), fill_small_holes_baseline(d, max_px, radius, rel)
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        assert np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])
+        assert np.isnan(a).sum() < np.isnan(d).sum()  # something was filled
+    out = fill_small_holes(d, 16, 3, 0.05)
+    assert np.isfinite(out[30:33, 10:14]).all() and np.isnan(out[50:56, 60:66]).all()
+    assert np.isnan(out[11, 45])
+
+
 def test_registration_identity_and_shift():
     intr = Intrinsics(100.0, 100.0, 24.5, 19.5, 50, 40)
     d = flat(2.0)

@@ -145,19 +145,25 @@ def fill_small_holes(depth_m: np.ndarray, max_px: int = 16, radius: int = 3, rel
         return out
     lut = np.zeros(n, bool)
     lut[small_ids] = True
-    small = lut[lab] & invalid
+    holes = np.flatnonzero(invalid)
+    small = holes[lut[lab.ravel()[holes]]]  # flat indices of the pixels of small holes
+    # Only the windows around those pixels (a few percent of the frame) are summed, gathered from
+    # a copy padded by ``radius`` with NaN (no depth), which the NaN-ignoring reductions skip.
+    h, w = d.shape
     k = 2 * radius + 1
-    valid = (~invalid).astype(np.float32)
-    z = np.where(invalid, np.float32(0), d)
-    s = cv2.boxFilter(z, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    c = cv2.boxFilter(valid, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    kern = np.ones((k, k), np.uint8)
-    hi = cv2.dilate(z, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
-    lo = cv2.erode(np.where(invalid, np.float32(np.inf), d), kern, borderType=cv2.BORDER_CONSTANT,
-                   borderValue=float("inf"))
+    padded = np.pad(d, radius, constant_values=np.nan)
+    dy, dx = np.divmod(np.arange(k * k), k)
+    offsets = dy * (w + k - 1) + dx  # window offsets in the padded grid, from its top-left corner
+    rows, cols = np.divmod(small, w)
+    vals = padded.ravel()[(rows * (w + k - 1) + cols)[:, None] + offsets[None, :]]
+    present = ~np.isnan(vals)
+    s = np.sum(vals, axis=1, dtype=np.float64, where=present).astype(np.float32)
+    c = np.count_nonzero(present, axis=1).astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ok = small & (c > 0.5) & (hi <= lo * np.float32(1 + rel))
-        out[ok] = s[ok] / c[ok]
+        hi = np.fmax.reduce(vals, axis=1)
+        lo = np.fmin.reduce(vals, axis=1)
+        ok = (c > 0.5) & (hi <= lo * np.float32(1 + rel))
+    out.ravel()[small[ok]] = s[ok] / c[ok]
     return out
 
 
