@@ -250,144 +250,178 @@ class GraphRunner:
                 self._fail(name, exc)
 
     # -- threaded --------------------------------------------------------------------
-    def _sink_mailbox(self, name: str, sink: Sink, policy: str, capacity: int) -> Mailbox:
-        """A sink's own mailbox. Behind a live source (policy 'auto' resolved to 'latest') each sink
-        gets the input policy it declares, so a slow sink never holds the chain and a lossless one
-        queues on its own; a fast replay stays lossless everywhere, and an explicit graph.policy
-        applies to every edge."""
-        own = declared(sink).input
-        if self.opt.policy == "auto" and policy == "latest" and own is not None:
-            return Mailbox(f"->{name}", own.capacity, own.policy)
-        return Mailbox(f"->{name}", capacity, policy)
+    def _run_threaded(self, on_tick, tick_s) -> None:
+        run = _ThreadedRun(self)
+        run.start()
+        run.watch(on_tick, tick_s)
 
+
+class _ThreadedRun:
+    """One threaded run of a GraphRunner: a bounded mailbox in front of each chain segment and each
+    sink, a thread for the source, each segment and each sink, and the watch the calling thread
+    keeps over them (ticks, the drain timeout after a stop, the grace after an abort)."""
+
+    def __init__(self, runner: GraphRunner) -> None:
+        self.runner = runner
+        self.graph = runner.graph
+        self.segments = self._segments()
+        self.chain_in, self.sink_in = self._mailboxes()
+        runner.metrics.edges = {mb.name: mb for mb in self.chain_in + self.sink_in}
+        self.threads: list[threading.Thread] = []
+        self._stop_seen_at: float | None = None
+        self._abort_seen_at: float | None = None
+
+    # -- edges -----------------------------------------------------------------------
     def _segments(self) -> list[list[int]]:
         """The chain's stages grouped by thread: one thread each ('threads'), or all in one ('one')."""
         n = len(self.graph.stages)
         if not n:
             return []
-        return [list(range(n))] if self.opt.chain == "one" else [[i] for i in range(n)]
+        return [list(range(n))] if self.runner.opt.chain == "one" else [[i] for i in range(n)]
 
-    def _run_threaded(self, on_tick, tick_s) -> None:
-        g = self.graph
-        policy = self.policy
-        cap = self.opt.queue_size
-        segments = self._segments()
+    def _mailboxes(self) -> tuple[list[Mailbox], list[Mailbox]]:
+        """The mailbox in front of each segment, named a->b with b the segment's first stage, and
+        in front of each sink, named after the chain's last stage (or the source) and the sink."""
+        g, policy, cap = self.graph, self.runner.policy, self.runner.opt.queue_size
         names = [g.source[0]] + [n for n, _ in g.stages]
-        # the mailbox in front of each segment: a->b, b the segment's first stage
-        chain_in: list[Mailbox] = [Mailbox(f"{names[seg[0]]}->{names[seg[0] + 1]}", cap, policy) for seg in segments]
-        sink_in: list[Mailbox] = [self._sink_mailbox(n, sink, policy, cap) for n, sink in g.sinks]
-        last = names[-1]
-        for mb, (n, _) in zip(sink_in, g.sinks):
-            mb.name = f"{last}->{n}"
-        self.metrics.edges = {mb.name: mb for mb in chain_in + sink_in}
+        chain_in = [Mailbox(f"{names[seg[0]]}->{names[seg[0] + 1]}", cap, policy) for seg in self.segments]
+        sink_in = [self._sink_mailbox(f"{names[-1]}->{n}", sink, policy, cap) for n, sink in g.sinks]
+        return chain_in, sink_in
 
-        def emit(outs: list[Mailbox], item) -> None:
-            for mb in outs:
-                mb.put(item, stop=self._abort)
+    def _sink_mailbox(self, edge: str, sink: Sink, policy: str, capacity: int) -> Mailbox:
+        """A sink's own mailbox. Behind a live source (policy 'auto' resolved to 'latest') each sink
+        gets the input policy it declares, so a slow sink never holds the chain and a lossless one
+        queues on its own; a fast replay stays lossless everywhere, and an explicit graph.policy
+        applies to every edge."""
+        own = declared(sink).input
+        if self.runner.opt.policy == "auto" and policy == "latest" and own is not None:
+            return Mailbox(edge, own.capacity, own.policy)
+        return Mailbox(edge, capacity, policy)
 
-        def fan_out(item) -> None:
-            if item is not EOS:
-                self.metrics.chain_done(item.t_capture_ns, time.monotonic_ns())
-            emit(sink_in, item)
+    def _fan_out(self, item) -> None:
+        if item is not EOS:
+            self.runner.metrics.chain_done(item.t_capture_ns, time.monotonic_ns())
+        for mb in self.sink_in:
+            mb.put(item, stop=self.runner._abort)
 
-        first_out = [chain_in[0]] if chain_in else None
+    def _forward(self, k: int) -> Callable[[object], None]:
+        """Where segment ``k``'s output goes (k = -1: the source's): the next segment's mailbox,
+        or after the last segment every sink's."""
+        if k + 1 < len(self.chain_in):
+            nxt = self.chain_in[k + 1]
+            return lambda item: nxt.put(item, stop=self.runner._abort)
+        return self._fan_out
 
-        def source_loop() -> None:
-            name, source = g.source
-            t0 = time.monotonic_ns()
-            n = 0
-            try:
-                while not self._stop_source.is_set() and not self._limits_reached(n, t0):
-                    frame = self._read(name, source)
-                    if frame is None:
-                        self.source_ended = True
+    # -- threads ---------------------------------------------------------------------
+    def _source_loop(self) -> None:
+        r = self.runner
+        name, source = self.graph.source
+        forward = self._forward(-1)
+        t0 = time.monotonic_ns()
+        n = 0
+        try:
+            while not r._stop_source.is_set() and not r._limits_reached(n, t0):
+                frame = r._read(name, source)
+                if frame is None:
+                    r.source_ended = True
+                    break
+                n += 1
+                forward(frame)
+        except BaseException as exc:  # noqa: BLE001
+            r._fail(name, exc)
+        finally:
+            forward(EOS)
+
+    def _stage_loop(self, k: int) -> None:
+        r = self.runner
+        inbox, forward = self.chain_in[k], self._forward(k)
+        name = self.graph.stages[self.segments[k][0]][0]
+        try:
+            while True:
+                item = inbox.get(stop=r._abort)
+                if item is EOS:
+                    break
+                for i in self.segments[k]:
+                    name, stage = self.graph.stages[i]
+                    item = r._process(name, stage, item)
+                    if item is None:
                         break
-                    n += 1
-                    if first_out is not None:
-                        emit(first_out, frame)
-                    else:
-                        fan_out(frame)
-            except BaseException as exc:  # noqa: BLE001
-                self._fail(name, exc)
-            finally:
-                if first_out is not None:
-                    emit(first_out, EOS)
-                else:
-                    fan_out(EOS)
+                if item is not None:
+                    forward(item)
+        except BaseException as exc:  # noqa: BLE001
+            r._fail(name, exc)
+            r._discard_until_end(inbox)
+        finally:
+            forward(EOS)
 
-        def stage_loop(k: int) -> None:
-            inbox = chain_in[k]
-            forward = (lambda item: emit([chain_in[k + 1]], item)) if k + 1 < len(chain_in) else fan_out
-            name = g.stages[segments[k][0]][0]
+    def _sink_loop(self, j: int) -> None:
+        r = self.runner
+        name, sink = self.graph.sinks[j]
+        inbox = self.sink_in[j]
+        if declared(sink).background and not run_in_background():
+            log.debug("sink '%s': could not lower its thread's priority", name)
+        try:
+            while True:
+                item = inbox.get(stop=r._abort)
+                if item is EOS:
+                    break
+                r._consume(name, sink, item)
+        except BaseException as exc:  # noqa: BLE001
+            r._fail(name, exc)
+            r._discard_until_end(inbox)
+        finally:
             try:
-                while True:
-                    item = inbox.get(stop=self._abort)
-                    if item is EOS:
-                        break
-                    for i in segments[k]:
-                        name, stage = g.stages[i]
-                        item = self._process(name, stage, item)
-                        if item is None:
-                            break
-                    if item is not None:
-                        forward(item)
+                sink.flush()
             except BaseException as exc:  # noqa: BLE001
-                self._fail(name, exc)
-                self._discard_until_end(inbox)
-            finally:
-                forward(EOS)
+                r._fail(name, exc)
 
-        def sink_loop(j: int) -> None:
-            name, sink = g.sinks[j]
-            inbox = sink_in[j]
-            if declared(sink).background and not run_in_background():
-                log.debug("sink '%s': could not lower its thread's priority", name)
-            try:
-                while True:
-                    item = inbox.get(stop=self._abort)
-                    if item is EOS:
-                        break
-                    self._consume(name, sink, item)
-            except BaseException as exc:  # noqa: BLE001
-                self._fail(name, exc)
-                self._discard_until_end(inbox)
-            finally:
-                try:
-                    sink.flush()
-                except BaseException as exc:  # noqa: BLE001
-                    self._fail(name, exc)
-
-        threads = [threading.Thread(target=source_loop, name=f"src:{g.source[0]}", daemon=True)]
-        threads += [threading.Thread(target=stage_loop, args=(k,), daemon=True,
-                                     name="stage:" + "+".join(g.stages[i][0] for i in seg)) for k, seg in enumerate(segments)]
-        threads += [threading.Thread(target=sink_loop, args=(j,), name=f"sink:{n}", daemon=True) for j, (n, _) in enumerate(g.sinks)]
+    def start(self) -> None:
+        g = self.graph
+        threads = [threading.Thread(target=self._source_loop, name=f"src:{g.source[0]}", daemon=True)]
+        threads += [threading.Thread(target=self._stage_loop, args=(k,), daemon=True,
+                                     name="stage:" + "+".join(g.stages[i][0] for i in seg))
+                    for k, seg in enumerate(self.segments)]
+        threads += [threading.Thread(target=self._sink_loop, args=(j,), name=f"sink:{n}", daemon=True)
+                    for j, (n, _) in enumerate(g.sinks)]
+        self.threads = threads
         for t in threads:
             t.start()
+
+    # -- the calling thread's watch ----------------------------------------------------
+    def watch(self, on_tick, tick_s) -> None:
+        """Until every thread has ended (or the stuck ones are abandoned), calling ``on_tick``
+        every ``tick_s``."""
         last_tick = time.monotonic_ns()
-        stop_seen_at: float | None = None
-        abort_seen_at: float | None = None
         while True:
-            alive = [t for t in threads if t.is_alive()]
+            alive = [t for t in self.threads if t.is_alive()]
             if not alive:
                 break
             # Wait on a thread that is still running: joining a finished one (the source,
             # once it has ended) returns at once, and this loop would spin holding the GIL
             # while the stages drain, stalling them.
             alive[0].join(timeout=0.05)
-            now = time.monotonic()
-            if self._stop_source.is_set() and stop_seen_at is None:
-                stop_seen_at = now
-            if stop_seen_at is not None and now - stop_seen_at > self.opt.drain_timeout_s and not self._abort.is_set():
-                log.warning("drain took longer than %.1f s; stopping now", self.opt.drain_timeout_s)
-                self._abort.set()
-            if self._abort.is_set():
-                abort_seen_at = abort_seen_at or now
-                # A thread stuck inside a stage call (a driver that never returns) must not
-                # hang the process: threads are daemons, we leave after a grace period.
-                if now - abort_seen_at > ABORT_GRACE_S:
-                    stuck = [t.name for t in threads if t.is_alive()]
-                    log.error("threads still busy after stop, abandoned: %s", ", ".join(stuck))
-                    break
+            if self._give_up(time.monotonic()):
+                break
             if on_tick is not None and time.monotonic_ns() - last_tick >= tick_s * 1e9:
                 last_tick = time.monotonic_ns()
-                on_tick(self.metrics)
+                on_tick(self.runner.metrics)
+
+    def _give_up(self, now: float) -> bool:
+        """A drain that outlasts the drain timeout after a stop becomes an abort; True once threads
+        are still busy a grace period after an abort (they are then left behind)."""
+        r = self.runner
+        if r._stop_source.is_set() and self._stop_seen_at is None:
+            self._stop_seen_at = now
+        if (self._stop_seen_at is not None and now - self._stop_seen_at > r.opt.drain_timeout_s
+                and not r._abort.is_set()):
+            log.warning("drain took longer than %.1f s; stopping now", r.opt.drain_timeout_s)
+            r._abort.set()
+        if r._abort.is_set():
+            self._abort_seen_at = self._abort_seen_at or now
+            # A thread stuck inside a stage call (a driver that never returns) must not
+            # hang the process: threads are daemons, we leave after a grace period.
+            if now - self._abort_seen_at > ABORT_GRACE_S:
+                stuck = [t.name for t in self.threads if t.is_alive()]
+                log.error("threads still busy after stop, abandoned: %s", ", ".join(stuck))
+                return True
+        return False
