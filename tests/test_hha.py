@@ -372,6 +372,33 @@ def test_stage_resolution_model_keeps_frames_smaller_than_the_network_input():
     assert np.array_equal(out.hha, hha(depth, intr, encoding=s.encoding, gravity=g, ranges=s.rng))
 
 
+def test_stage_resolution_model_over_n_is_a_fraction_of_the_network_input():
+    from edge.config import ConfigError, build_dataclass
+    from edge.depth.resample import decimate
+    from edge.stages.hha import HhaConfig
+
+    bundle = str(ROOT / "models" / "default")  # input 256x212
+    s, _ = stage(bundle=bundle, resolution="model/2")
+    assert s.work_size == (128, 106)
+    intr = small_intr(256, 212)
+    pose = camera_pose(3.0, 0.0, 1.2, pitch=math.radians(-10))
+    depth, _ = plane_depth(intr, pose, wall_x=0.5)
+    g = gravity_in_camera(pose)
+    out = s.process(make_frame(intr, depth, gravity=g))
+    d_s, i_s = decimate(depth, intr, 128, 106)
+    small = hha(d_s, i_s, encoding=s.encoding, gravity=g, ranges=s.rng)
+    assert out.hha.shape == (212, 256, 3)
+    # each small pixel fills one whole 2x2 block, so a 4x4 average of the network sees 2x2 of them
+    for dy in (0, 1):
+        for dx in (0, 1):
+            assert np.array_equal(out.hha[dy::2, dx::2], small)
+    for bad in ("model/0", "model/x", "model/", "model2"):
+        with pytest.raises((ConfigError, ValueError), match=r"resolution: expected (model/N|frame, model, model/N or WxH)"):
+            build_dataclass("hha", HhaConfig, {"resolution": bad, "bundle": bundle}).validate()
+    with pytest.raises((ConfigError, ValueError), match="resolution: 'model/2' needs bundle"):
+        build_dataclass("hha", HhaConfig, {"resolution": "model/2"}).validate()
+
+
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 def test_a_single_plane_does_not_determine_gravity(backend):
     """Looking straight down at the ground, or face-on at a wall: every normal is the same, and the

@@ -9,7 +9,8 @@ A frame without any valid depth gets an all-zero HHA and the flag ``hha_all_inva
 
 ``resolution`` picks the size HHA is computed at: the frame's, the model's input size
 (``model``, with ``bundle``: a quarter of the work at 512x424 -> 256x212, and what the
-network was trained on), or ``WxH``. Depth is decimated (nearest, with exact intrinsics,
+network was trained on), a fraction of it (``model/2``: for a network that averages its depth
+input over blocks, as the shipped one does over 4x4), or ``WxH``. Depth is decimated (nearest, with exact intrinsics,
 edge.depth.resample) and the HHA image is replicated back to frame size, so frame.hha
 keeps the frame's shape and a nearest downsample to the model's size returns it exactly.
 """
@@ -51,7 +52,7 @@ class HhaConfig:
     #: fewest normals for a gravity estimate
     min_gravity_normals: int = MIN_GRAVITY_NORMALS
     #: compute HHA at: frame (its size) | model (the bundle's input size, or the frame's if that is
-    #: smaller; needs bundle) | WxH
+    #: smaller; needs bundle) | model/N (1/N of the bundle's input size in each direction) | WxH
     resolution: str = "frame"
 
     def validate(self) -> None:
@@ -63,10 +64,22 @@ class HhaConfig:
             raise ValueError(f"fallback_gravity: expected a non-zero [gx, gy, gz], got {self.fallback_gravity}")
         if not self.ranges_file:
             self.ranges()
-        if self.resolution == "model" and not self.bundle:
-            raise ValueError("resolution: 'model' needs bundle = the model bundle whose input size to use")
-        if self.resolution not in ("frame", "model"):
+        if self.resolution.startswith("model"):
+            self.model_divisor()
+            if not self.bundle:
+                raise ValueError(f"resolution: {self.resolution!r} needs bundle = the model bundle whose input "
+                                 "size to use")
+        elif self.resolution != "frame":
             self.fixed_size()
+
+    def model_divisor(self) -> int:
+        """N of ``model/N`` (1 for ``model``)."""
+        if self.resolution == "model":
+            return 1
+        n = self.resolution.removeprefix("model/")
+        if self.resolution.startswith("model/") and n.isdigit() and 1 <= int(n) <= 16:
+            return int(n)
+        raise ValueError(f"resolution: expected model/N with N in 1..16, got {self.resolution!r}")
 
     def fixed_size(self) -> tuple[int, int]:
         from ..sizes import parse_size
@@ -75,7 +88,7 @@ class HhaConfig:
             return parse_size(self.resolution, "resolution")
         except ValueError as exc:
             if "expected WxH" in str(exc):
-                raise ValueError(f"resolution: expected frame, model or WxH (e.g. 256x212), "
+                raise ValueError(f"resolution: expected frame, model, model/N or WxH (e.g. 256x212), "
                                  f"got {self.resolution!r}") from None
             raise
 
@@ -125,10 +138,12 @@ class HhaStage:
             if b.depth_ranges is not None:
                 self.rng = HhaRanges.from_dict(b.depth_ranges)
         self.work_size = None  # (width, height) or None = the frame's
-        if self.cfg.resolution == "model":
+        if self.cfg.resolution.startswith("model"):
             if not self.cfg.bundle:
-                raise ValueError("resolution: 'model' needs bundle = the model bundle whose input size to use")
-            self.work_size = (b.width, b.height)
+                raise ValueError(f"resolution: {self.cfg.resolution!r} needs bundle = the model bundle whose input "
+                                 "size to use")
+            n = self.cfg.model_divisor()
+            self.work_size = (max(1, b.width // n), max(1, b.height // n))
         elif self.cfg.resolution != "frame":
             self.work_size = self.cfg.fixed_size()
         self.last_gravity = unit_vector3(self.cfg.fallback_gravity)
@@ -152,8 +167,8 @@ class HhaStage:
         h, w = frame.shape
         ws = self.work_size
         if ws is not None and (ws[0] > w or ws[1] > h):
-            if self.cfg.resolution == "model":
-                ws = None  # a frame smaller than the network's input: depth is never upsampled
+            if self.cfg.resolution.startswith("model"):
+                ws = None  # a frame smaller than the working size: depth is never upsampled
             else:
                 raise ValueError(f"hha.resolution: {ws[0]}x{ws[1]} is larger than the {w}x{h} frame")
         if ws is not None and ws != (w, h):
