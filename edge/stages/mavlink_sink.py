@@ -127,6 +127,108 @@ class MavlinkConfig:
             raise ValueError(f"reconnect_max_s: expected > 0, got {self.reconnect_max_s}")
 
 
+class HintMessages:
+    """The MAVLink messages of each hint about one frame, under one sink's settings: the pure maths
+    of edge.mavlink.obstacle and edge.mavlink.leafgrid, with the sector geometry kept per camera."""
+
+    def __init__(self, config: MavlinkConfig) -> None:
+        self.cfg = config
+        self._geom_key = None
+        self._geom = None
+
+    def labels(self, frame: Frame):
+        """The labels the hints read: the prediction, else (when allowed) the ground truth, else None."""
+        if frame.labels is not None:
+            return frame.labels
+        return frame.gt_labels if self.cfg.use_gt_labels else None
+
+    def class_ids(self):
+        """(wood, leaf, obstacle) class ids of the label table."""
+        from ..mavlink.obstacle import LEAF_IDS, WOOD_IDS
+
+        wood, leaf = WOOD_IDS[self.cfg.classes], LEAF_IDS[self.cfg.classes]
+        return wood, leaf, (wood + leaf if self.cfg.obstacles == "wood+leaf" else wood)
+
+    def geometry(self, frame: Frame):
+        from ..mavlink.obstacle import sector_geometry
+
+        key = (frame.intrinsics, self.cfg.sectors, self.cfg.mounting_yaw_deg)
+        if key != self._geom_key:
+            self._geom_key, self._geom = key, sector_geometry(frame.intrinsics, self.cfg.sectors,
+                                                              self.cfg.mounting_yaw_deg)
+        return self._geom
+
+    def obstacle(self, frame: Frame, labels):
+        """The OBSTACLE_DISTANCE fields (edge.mavlink.obstacle.ObstacleDistance), None when no sector
+        was looked at."""
+        from ..mavlink.obstacle import encode_distances, obstacle_message, sector_distances
+
+        c = self.cfg
+        geom = self.geometry(frame)
+        _, _, obstacle_ids = self.class_ids()
+        dist, seen = sector_distances(frame.best_depth, labels, frame.intrinsics, geom, obstacle_ids,
+                                      band=tuple(c.band), percentile=c.percentile, min_pixels=c.min_pixels,
+                                      metric=c.metric)
+        lo, hi = int(round(c.min_distance_m * 100)), int(round(c.max_distance_m * 100))
+        cm = encode_distances(dist, seen, lo, hi, clear_value=c.clear_value)
+        if not np.any(seen):
+            return None
+        return obstacle_message(frame.t_capture_ns // 1000, geom, cm, lo, hi, sensor_type=MAV_DISTANCE_SENSOR_LASER)
+
+    def distance_sensor(self, frame: Frame, msg) -> messages.Builder | None:
+        """DISTANCE_SENSOR for the forward sector of ``msg``, None when no sector faces forward or
+        it was not looked at."""
+        from ..mavlink.obstacle import UINT16_MAX, band_rows
+
+        j = self.geometry(frame).forward_sector()
+        if j is None or msg.distances[j] == UINT16_MAX:
+            return None
+        intr = frame.intrinsics
+        r0, r1 = band_rows(intr.height, tuple(self.cfg.band))
+        vfov = math.atan((r1 - 0.5 - intr.cy) / intr.fy) - math.atan((r0 - 0.5 - intr.cy) / intr.fy)
+        hfov = math.radians(msg.increment_f)
+        t_ms = frame.t_capture_ns // 1_000_000
+        return messages.distance_sensor(t_ms, msg.min_distance, msg.max_distance, msg.distances[j], hfov, vfov)
+
+    def fractions(self, frame: Frame, labels) -> list[messages.Builder] | None:
+        """NAMED_VALUE_FLOAT leaf_frac and wood_frac, None when the frame has no labelled pixel."""
+        from ..mavlink.leafgrid import frame_fractions
+
+        wood, leaf, _ = self.class_ids()
+        leaf_frac, wood_frac = frame_fractions(labels, wood, leaf)
+        if math.isnan(leaf_frac):
+            return None
+        t_ms = frame.t_capture_ns // 1_000_000
+        return [messages.named_value_float(t_ms, b"leaf_frac", leaf_frac),
+                messages.named_value_float(t_ms, b"wood_frac", wood_frac)]
+
+    def grid(self, frame: Frame, labels) -> list[messages.Builder]:
+        """The TUNNEL messages that carry the leaf grid."""
+        from ..mavlink.leafgrid import PAYLOAD_TYPE, encode, leaf_grid
+
+        c = self.cfg
+        wood, leaf, _ = self.class_ids()
+        grid = leaf_grid(labels, c.grid_cols, c.grid_rows, wood, leaf, seq=frame.seq)
+        return [messages.tunnel(c.tunnel_target_system, c.tunnel_target_component, PAYLOAD_TYPE, payload)
+                for payload in encode(grid)]
+
+
+class RateSchedule:
+    """When each hint kind is next due at its fixed rate, and which frame it used last."""
+
+    def __init__(self, periods: dict[str, float], now: float) -> None:
+        self.period = dict(periods)
+        self.due = dict.fromkeys(periods, now)
+        self.used: dict[str, tuple[int, int] | None] = dict.fromkeys(periods)
+
+    def claim(self, kind: str, key: tuple[int, int], now: float) -> None:
+        """``kind`` goes out now from the frame ``key``: its next slot keeps the fixed rate, but after
+        a pause it starts afresh instead of bursting."""
+        period, due = self.period[kind], self.due[kind]
+        self.due[kind] = due + period if now - due < period else now + period
+        self.used[kind] = key
+
+
 class MavlinkSink:
     ROLE = "sink"
     Config = MavlinkConfig
@@ -140,6 +242,7 @@ class MavlinkSink:
 
     def __init__(self, config: MavlinkConfig) -> None:
         self.cfg = config
+        self.hints = HintMessages(config)
         self._latest: Frame | None = None
         self._latest_lock = threading.Lock()
         self._stop = threading.Event()
@@ -151,24 +254,15 @@ class MavlinkSink:
         # what went out: per message kind, hint age at send (ms) and send times (monotonic ns)
         self.ages_ms = {k: collections.deque(maxlen=4096) for k in KINDS}
         self.sent_ns = {k: collections.deque(maxlen=4096) for k in KINDS + ("HEARTBEAT",)}
-        self._geom_key = None
-        self._geom = None
 
     # -- lifecycle -------------------------------------------------------------------
     def open(self, ctx: StageContext) -> None:
         from ..mavlink.link import Endpoint
-        from ..mavlink.signing import load_key, readable_by_others
 
         self.ctx = ctx
         c = self.cfg
-        key = None
-        if c.key_file:
-            key = load_key(c.key_file)
-            if readable_by_others(c.key_file):
-                ctx.log.warning("mavlink: signing key file %s is readable by group/others; chmod 600 it", c.key_file)
-            ctx.log.info("mavlink: signing outgoing messages with the key from %s", c.key_file)
-        self.link = Endpoint(c.url, baud=c.baud, system_id=c.system_id, component_id=c.component_id, key=key,
-                             count=ctx.count, log=ctx.log, retry_max_s=c.reconnect_max_s)
+        self.link = Endpoint(c.url, baud=c.baud, system_id=c.system_id, component_id=c.component_id,
+                             key=self._signing_key(), count=ctx.count, log=ctx.log, retry_max_s=c.reconnect_max_s)
         if not self.link.connect():
             ctx.log.warning("mavlink: %s not reachable yet; retrying in the background", c.url)
         self._stop.clear()
@@ -176,6 +270,18 @@ class MavlinkSink:
                          threading.Thread(target=self._sender_loop, name=f"{ctx.name}:sender", daemon=True)]
         for t in self._threads:
             t.start()
+
+    def _signing_key(self) -> bytes | None:
+        from ..mavlink.signing import load_key, readable_by_others
+
+        key_file = self.cfg.key_file
+        if not key_file:
+            return None
+        key = load_key(key_file)
+        if readable_by_others(key_file):
+            self.ctx.log.warning("mavlink: signing key file %s is readable by group/others; chmod 600 it", key_file)
+        self.ctx.log.info("mavlink: signing outgoing messages with the key from %s", key_file)
+        return key
 
     def consume(self, frame: Frame) -> None:
         with self._latest_lock:
@@ -207,36 +313,15 @@ class MavlinkSink:
 
     def _sender_loop(self) -> None:
         c = self.cfg
-        period = {"OBSTACLE_DISTANCE": 1.0 / c.obstacle_rate_hz, "NAMED_VALUE_FLOAT": 1.0 / c.fractions_rate_hz,
-                  "TUNNEL": 1.0 / c.grid_rate_hz}
-        send = {"OBSTACLE_DISTANCE": self._send_obstacles, "NAMED_VALUE_FLOAT": self._send_fractions,
-                "TUNNEL": self._send_grid}
-        now = time.monotonic()
-        due = dict.fromkeys(KINDS, now)
-        used: dict[str, tuple[int, int] | None] = dict.fromkeys(KINDS)
+        schedule = RateSchedule({"OBSTACLE_DISTANCE": 1.0 / c.obstacle_rate_hz,
+                                 "NAMED_VALUE_FLOAT": 1.0 / c.fractions_rate_hz, "TUNNEL": 1.0 / c.grid_rate_hz},
+                                time.monotonic())
         while not self._stop.is_set():
             pending: list[float] = []
             try:
                 self._new_frame.clear()  # before reading: a frame that arrives after wakes the wait below
                 self.link.poll()
-                with self._latest_lock:
-                    frame = self._latest
-                key = None if frame is None else (frame.seq, frame.t_capture_ns)
-                now = time.monotonic()
-                for kind in KINDS:
-                    if key is None or used[kind] == key:
-                        continue
-                    if now < due[kind]:
-                        pending.append(due[kind])
-                        continue
-                    # keep the fixed rate, but after a pause start afresh instead of bursting
-                    due[kind] = due[kind] + period[kind] if now - due[kind] < period[kind] else now + period[kind]
-                    used[kind] = key
-                    age_ms = (time.monotonic_ns() - frame.t_capture_ns) / 1e6
-                    if age_ms > c.max_age_ms:
-                        self.ctx.count("stale_skipped", 1)
-                        continue
-                    send[kind](frame)
+                self._send_due(schedule, pending)
             except Exception as exc:  # noqa: BLE001 - a bad frame must not kill the hints for good
                 self.ctx.count("hint_errors", 1)
                 self.ctx.log.error("mavlink: hint failed: %s: %s", type(exc).__name__, exc)
@@ -244,52 +329,51 @@ class MavlinkSink:
             wait = min(pending) - time.monotonic() if pending else SENDER_POLL_S
             self._new_frame.wait(min(max(0.0, wait), SENDER_POLL_S))
 
+    def _send_due(self, schedule: RateSchedule, pending: list[float]) -> None:
+        """Send each hint kind that is due and has a frame it has not used yet (unless that frame is
+        older than max_age_ms); the due times of the kinds whose slot is still to come go into
+        ``pending``."""
+        with self._latest_lock:
+            frame = self._latest
+        if frame is None:
+            return
+        key = (frame.seq, frame.t_capture_ns)
+        send = {"OBSTACLE_DISTANCE": self._send_obstacles, "NAMED_VALUE_FLOAT": self._send_fractions,
+                "TUNNEL": self._send_grid}
+        now = time.monotonic()
+        for kind in KINDS:
+            if schedule.used[kind] == key:
+                continue
+            if now < schedule.due[kind]:
+                pending.append(schedule.due[kind])
+                continue
+            schedule.claim(kind, key, now)
+            if (time.monotonic_ns() - frame.t_capture_ns) / 1e6 > self.cfg.max_age_ms:
+                self.ctx.count("stale_skipped", 1)
+                continue
+            send[kind](frame)
+
     # -- hints -----------------------------------------------------------------------
-    def _inputs(self, frame: Frame):
-        labels = frame.labels if frame.labels is not None else (frame.gt_labels if self.cfg.use_gt_labels else None)
+    def _labels(self, frame: Frame):
+        labels = self.hints.labels(frame)
         if labels is None:
             self.ctx.count("no_labels", 1)
-        depth = frame.best_depth
-        return depth, labels
+        return labels
 
-    def _class_ids(self):
-        from ..mavlink.obstacle import LEAF_IDS, WOOD_IDS
-
-        wood, leaf = WOOD_IDS[self.cfg.classes], LEAF_IDS[self.cfg.classes]
-        return wood, leaf, (wood + leaf if self.cfg.obstacles == "wood+leaf" else wood)
-
-    def _geometry(self, frame: Frame):
-        from ..mavlink.obstacle import sector_geometry
-
-        key = (frame.intrinsics, self.cfg.sectors, self.cfg.mounting_yaw_deg)
-        if key != self._geom_key:
-            self._geom_key, self._geom = key, sector_geometry(frame.intrinsics, self.cfg.sectors,
-                                                              self.cfg.mounting_yaw_deg)
-        return self._geom
-
-    def _sent(self, kind: str, frame: Frame, n: int = 1) -> None:
+    def _sent(self, kind: str, frame: Frame) -> None:
         t = time.monotonic_ns()
         self.ages_ms[kind].append((t - frame.t_capture_ns) / 1e6)
         self.sent_ns[kind].append(t)
 
     def obstacle_message(self, frame: Frame):
         """The OBSTACLE_DISTANCE fields for ``frame`` (None without labels or when nothing was seen)."""
-        from ..mavlink.obstacle import encode_distances, obstacle_message, sector_distances
-
-        c = self.cfg
-        depth, labels = self._inputs(frame)
+        labels = self._labels(frame)
         if labels is None:
             return None
-        geom = self._geometry(frame)
-        _, _, obstacle_ids = self._class_ids()
-        dist, seen = sector_distances(depth, labels, frame.intrinsics, geom, obstacle_ids, band=tuple(c.band),
-                                      percentile=c.percentile, min_pixels=c.min_pixels, metric=c.metric)
-        lo, hi = int(round(c.min_distance_m * 100)), int(round(c.max_distance_m * 100))
-        cm = encode_distances(dist, seen, lo, hi, clear_value=c.clear_value)
-        if not np.any(seen):
+        msg = self.hints.obstacle(frame, labels)
+        if msg is None:
             self.ctx.count("nothing_seen", 1)
-            return None
-        return obstacle_message(frame.t_capture_ns // 1000, geom, cm, lo, hi, sensor_type=MAV_DISTANCE_SENSOR_LASER)
+        return msg
 
     def _send_obstacles(self, frame: Frame) -> None:
         from ..mavlink.rules import check_obstacle_distance
@@ -306,54 +390,28 @@ class MavlinkSink:
             self.ctx.count("obstacle_distance_sent", 1)
             self._sent("OBSTACLE_DISTANCE", frame)
         if self.cfg.distance_sensor:
-            self._send_forward(frame, msg)
-
-    def _send_forward(self, frame: Frame, msg) -> None:
-        from ..mavlink.obstacle import UINT16_MAX, band_rows
-
-        j = self._geometry(frame).forward_sector()
-        if j is None or msg.distances[j] == UINT16_MAX:
-            return
-        intr = frame.intrinsics
-        r0, r1 = band_rows(intr.height, tuple(self.cfg.band))
-        vfov = math.atan((r1 - 0.5 - intr.cy) / intr.fy) - math.atan((r0 - 0.5 - intr.cy) / intr.fy)
-        hfov = math.radians(msg.increment_f)
-        t_ms = frame.t_capture_ns // 1_000_000
-        if self.link.send("DISTANCE_SENSOR", messages.distance_sensor(t_ms, msg.min_distance, msg.max_distance,
-                                                                      msg.distances[j], hfov, vfov)):
-            self.ctx.count("distance_sensor_sent", 1)
+            forward = self.hints.distance_sensor(frame, msg)
+            if forward is not None and self.link.send("DISTANCE_SENSOR", forward):
+                self.ctx.count("distance_sensor_sent", 1)
 
     def _send_fractions(self, frame: Frame) -> None:
-        from ..mavlink.leafgrid import frame_fractions
-
-        _, labels = self._inputs(frame)
+        labels = self._labels(frame)
         if labels is None:
             return
-        wood, leaf, _ = self._class_ids()
-        leaf_frac, wood_frac = frame_fractions(labels, wood, leaf)
-        if math.isnan(leaf_frac):
+        both = self.hints.fractions(frame, labels)
+        if both is None:
             return
-        t_ms = frame.t_capture_ns // 1_000_000
-        ok = self.link.send("NAMED_VALUE_FLOAT", messages.named_value_float(t_ms, b"leaf_frac", leaf_frac))
-        ok = self.link.send("NAMED_VALUE_FLOAT", messages.named_value_float(t_ms, b"wood_frac", wood_frac)) and ok
+        ok = self.link.send("NAMED_VALUE_FLOAT", both[0])
+        ok = self.link.send("NAMED_VALUE_FLOAT", both[1]) and ok
         if ok:
             self.ctx.count("named_value_float_sent", 2)
             self._sent("NAMED_VALUE_FLOAT", frame)
 
     def _send_grid(self, frame: Frame) -> None:
-        from ..mavlink.leafgrid import PAYLOAD_TYPE, encode, leaf_grid
-
-        _, labels = self._inputs(frame)
+        labels = self._labels(frame)
         if labels is None:
             return
-        wood, leaf, _ = self._class_ids()
-        grid = leaf_grid(labels, self.cfg.grid_cols, self.cfg.grid_rows, wood, leaf, seq=frame.seq)
-        c = self.cfg
-        sent = 0
-        for payload in encode(grid):
-            if self.link.send("TUNNEL", messages.tunnel(c.tunnel_target_system, c.tunnel_target_component,
-                                                        PAYLOAD_TYPE, payload)):
-                sent += 1
+        sent = sum(1 for tunnel in self.hints.grid(frame, labels) if self.link.send("TUNNEL", tunnel))
         if sent:
             self.ctx.count("tunnel_sent", sent)
             self._sent("TUNNEL", frame)
