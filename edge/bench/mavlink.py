@@ -59,34 +59,36 @@ def _start_monitor(url: str, duration: float) -> subprocess.Popen:
     return proc
 
 
-def run(args) -> dict:
-    from ..runner import Graph, GraphOptions, GraphRunner
-    from ..stage import StageContext
-    from ..stages.mavlink_sink import MavlinkConfig, MavlinkSink
+def _camera(args, w: int, h: int):
+    """The graph's source: the analytic scene paced at --fps like a camera, rendered live or beforehand."""
     from ..stages.scene import AnalyticSceneSource, SceneConfig
-    from ..mavlink import leafgrid, obstacle
 
-    w, h = parse_size(args.size)
-    if args.seconds <= 0 or args.fps <= 0 or args.rate <= 0:
-        raise ValueError("--seconds, --fps and --rate must be > 0")
+    if args.render_live:
+        return AnalyticSceneSource(SceneConfig(width=w, height=h, frames=0, fps=args.fps, live=True))
+    from .pipeline import MemorySource, make_frames
+
+    src = MemorySource(make_frames(w, h, max(1, args.unique)), count=10**9, fps=args.fps)
+    src.live = True  # a camera: 'latest' edges, fresh capture time on every frame
+    return src
+
+
+def _run_graph(args, w: int, h: int):
+    """The graph (camera -> [infer] -> mavlink sink) for --seconds, sending to a monitor in its own
+    process; (sink, runner summary, what the monitor received by message type)."""
+    from ..runner import Graph, GraphOptions, GraphRunner
+    from ..stages.mavlink_sink import MavlinkConfig, MavlinkSink
+
     port = free_port(socket.SOCK_DGRAM)
     mon = _start_monitor(f"udpin:127.0.0.1:{port}", args.seconds + 4.0)
     cfg = MavlinkConfig(url=f"udpout:127.0.0.1:{port}", obstacle_rate_hz=args.rate)
     cfg.validate()
     sink = MavlinkSink(cfg)
-    if args.render_live:
-        src = AnalyticSceneSource(SceneConfig(width=w, height=h, frames=0, fps=args.fps, live=True))
-    else:
-        from .pipeline import MemorySource, make_frames
-
-        src = MemorySource(make_frames(w, h, max(1, args.unique)), count=10**9, fps=args.fps)
-        src.live = True  # a camera: 'latest' edges, fresh capture time on every frame
     stages = []
     if args.bundle:
         from ..stages.infer import InferConfig, InferenceStage
 
         stages.append(("infer", InferenceStage(InferConfig(bundle=args.bundle))))
-    graph = Graph(source=("scene", src), stages=stages, sinks=[("mavlink", sink)])
+    graph = Graph(source=("scene", _camera(args, w, h)), stages=stages, sinks=[("mavlink", sink)])
     # read the monitor's output while it runs: a full pipe would stall it and fake a late arrival
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(mon.stdout), daemon=True)
@@ -98,12 +100,18 @@ def run(args) -> dict:
         if mon.poll() is None:
             mon.kill()
     reader.join(timeout=10)
-    events = [json.loads(x) for x in lines if x.strip()]
-    received = {}
-    for e in events:
+    received: dict[str, list[dict]] = {}
+    for e in (json.loads(x) for x in lines if x.strip()):
         received.setdefault(e["type"], []).append(e)
+    return sink, summary, received
 
-    # cost of the pure hint maths on the same frames, measured in this process
+
+def _hint_costs(cfg, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """ms per call of the pure hint maths (one obstacle hint, one leaf grid) on scene frames, in this process."""
+    from ..mavlink import leafgrid, obstacle
+    from ..stage import StageContext
+    from ..stages.scene import AnalyticSceneSource, SceneConfig
+
     probe = AnalyticSceneSource(SceneConfig(width=w, height=h, frames=8))
     probe.open(StageContext("probe"))
     frames = [probe.read() for _ in range(8)]
@@ -120,8 +128,15 @@ def run(args) -> dict:
         f = frames[next(it) % 8]
         leafgrid.encode(leafgrid.leaf_grid(f.gt_labels, cfg.grid_cols, cfg.grid_rows, wood, (5,)))
 
-    t_od = timings_ms(one_obstacle, 50)
-    t_grid = timings_ms(one_grid, 50)
+    return timings_ms(one_obstacle, 50), timings_ms(one_grid, 50)
+
+
+def run(args) -> dict:
+    w, h = parse_size(args.size)
+    if args.seconds <= 0 or args.fps <= 0 or args.rate <= 0:
+        raise ValueError("--seconds, --fps and --rate must be > 0")
+    sink, summary, received = _run_graph(args, w, h)
+    t_od, t_grid = _hint_costs(sink.cfg, w, h)
 
     ages = np.asarray(sink.ages_ms["OBSTACLE_DISTANCE"], dtype=np.float64)
     if ages.size == 0:
