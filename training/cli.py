@@ -140,6 +140,9 @@ def register_eval(sub) -> None:
                    "model.onnx, INT8 or not) in onnxruntime instead of the run's model.pt; same data and metrics")
     p.add_argument("--bundle", metavar="DIR", help="evaluate the bundle's model.onnx (as --onnx) and write the "
                    "report into DIR/model.json as 'evaluation'")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a bundle only: a setting of the edge graph it is scored through (repeatable), e.g. "
+                        "hha.resolution=model")
     p.add_argument("--json", action="store_true", help="print the full report as one JSON object")
     p.add_argument("--out", help="write the report here (default RUN/eval.json)")
     p.set_defaults(func=_eval)
@@ -162,10 +165,12 @@ def _eval_bundle(args) -> int:
 
     try:
         rep = evaluate_bundle(args.run, args.data, noise=args.noise == "kinect", limit=args.limit,
-                              progress=not args.json)
+                              progress=not args.json, overrides=args.set)
     except (ValueError, BundleError) as exc:
         return _fail(str(exc))
     rep.update({"run": Path(args.run).name, "split": "all", "model": str(Path(args.run) / "model.onnx")})
+    if args.set:
+        rep["graph_settings"] = list(args.set)
     if args.out:
         write(rep, Path(args.out))
     print(json.dumps(rep) if args.json else markdown(rep))
@@ -179,6 +184,9 @@ def _eval(args) -> int:
         return _eval_bundle(args)
     if args.bundle and args.onnx:
         return _fail("--bundle evaluates DIR/model.onnx; give --bundle or --onnx, not both")
+    if args.set:
+        return _fail(f"--set: {args.run} is a training run, scored in torch; --set changes the edge graph a "
+                     "model bundle is scored through")
     onnx = str(Path(args.bundle) / "model.onnx") if args.bundle else args.onnx
     try:
         rep = evaluate(args.run, args.data, args.split, args.noise, limit=args.limit, progress=not args.json,

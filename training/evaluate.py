@@ -150,14 +150,16 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, noise: bool = False, l
             pass
 
     recs = recordings_under(data)
+    # every recording's graph configured (and any mistake in the settings reported) before the bar starts
+    configs = [load_config(None, ['graph.sinks=["null"]', 'graph.mode="sequential"', f'synthetic.path="{rec}"',
+                                  'synthetic.rate="fast"', "synthetic.loop=false",
+                                  f"synthetic.noise={str(noise).lower()}", f'hha.bundle="{b.path}"',
+                                  f'infer.bundle="{b.path}"', f"infer.threads={threads}"] + list(overrides or []))
+               for rec in recs]
     bar = tqdm(total=None, desc="eval", unit="frame", disable=not progress)
-    for rec in recs:
+    for rec, cfg in zip(recs, configs):
         meta = json.loads((rec / "meta.json").read_text())
         group = str(meta.get("species", rec.name))
-        cfg = load_config(None, ['graph.sinks=["null"]', 'graph.mode="sequential"', f'synthetic.path="{rec}"',
-                                 'synthetic.rate="fast"', "synthetic.loop=false", f"synthetic.noise={str(noise).lower()}",
-                                 f'hha.bundle="{b.path}"', f'infer.bundle="{b.path}"', f"infer.threads={threads}"]
-                          + list(overrides or []))
         shipped = instantiate(cfg)
         g = Graph(source=shipped.source, stages=shipped.stages, sinks=[("collect", Collect())])
         GraphRunner(g, GraphOptions(mode="sequential", max_frames=limit or None)).run()
