@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from edge.config import ConfigError, load_config
-from edge.infer.bundle import BundleError, load_bundle
+from edge.infer.bundle import BUNDLE_FORMAT, BUNDLE_VERSION, BundleError, load_bundle, write_model_json
 from edge.infer.tensors import labels_from_logits, to_input
 from edge.stage import StageContext
 from edge.stages.infer import InferConfig, InferenceStage
@@ -107,6 +107,20 @@ def test_bundle_errors(tmp_path):
     (tmp_path / "m" / "model.json").write_text("{not json")
     with pytest.raises(BundleError, match="model.json: not valid JSON"):
         load_bundle(tmp_path / "m")
+
+
+def test_write_model_json_stamps_the_format_first_and_leaves_no_temporary_file(tmp_path):
+    make_bundle(tmp_path / "m")
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    fields = {k: v for k, v in meta.items() if k not in ("format", "version")}
+    assert write_model_json(tmp_path / "m", dict(fields, note="amended")) == tmp_path / "m" / "model.json"
+    doc = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert list(doc)[:3] == ["format", "version", "run"]
+    assert (doc["format"], doc["version"]) == (BUNDLE_FORMAT, BUNDLE_VERSION) == ("arborseg-model-bundle", 1)
+    assert doc["note"] == "amended" and doc["inputs"] == meta["inputs"]
+    assert sorted(p.name for p in (tmp_path / "m").iterdir()) == ["model.json", "model.onnx"]
+    b = load_bundle(tmp_path / "m" / "model.json")
+    assert (b.model_id, b.width, b.height, b.depth_encoding, b.output_kind) == ("tiny-0", 32, 24, "normalized", "logits")
 
 
 def test_corrupt_onnx_fails_at_open(tmp_path):

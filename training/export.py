@@ -14,10 +14,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from edge.infer.bundle import BUNDLE_FORMAT, BUNDLE_VERSION, BundleError, write_model_json
+
 from .models import ScaledInput, count_parameters
 from .train import load_model
 
-BUNDLE_FORMAT = "arborseg-model-bundle"
 OPSET = 17
 
 
@@ -209,7 +210,7 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
     c = meta["depth_encoding"]["channels"]
     bundle = {
         "format": BUNDLE_FORMAT,
-        "version": 1,
+        "version": BUNDLE_VERSION,
         "architecture": {"arch": meta["spec"]["arch"], "spec": meta["spec"], "parameters": count_parameters(model),
                          "schedule": meta["schedule"], "weighting": meta["weighting"],
                          "internal_scale": scale},
@@ -243,9 +244,7 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
         bundle["speed"] = {"onnxruntime_cpu_2_threads": bench(sess, feeds, bench_repeat)}
     if quant is not None:
         bundle["int8" if precision == "fp32" else "quantization"] = quant
-    (out_dir / "model.json").write_text(json.dumps(bundle, indent=1))
-    from edge.infer.bundle import BundleError
-
+    write_model_json(out_dir, bundle)
     from .quantize import write_self_test
 
     rgb, depth = probe_images_of(inputs_list[0], bundle)
@@ -254,7 +253,7 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
     except BundleError as exc:
         # a bundle the edge cannot run (a training-only depth encoding) has nothing to self-test
         bundle["self_test"] = {"skipped": str(exc)}
-        (out_dir / "model.json").write_text(json.dumps(bundle, indent=1))
+        write_model_json(out_dir, bundle)
     return bundle
 
 
@@ -357,6 +356,4 @@ def record_evaluation(bundle_dir: Path, report: dict, command: str) -> None:
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"--bundle: {mj}: cannot read the bundle's model.json ({exc})") from None
     meta["evaluation"] = dict(report, command=command)
-    tmp = mj.with_name(".model.json.tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
-    tmp.replace(mj)
+    write_model_json(bundle_dir, meta)

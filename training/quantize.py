@@ -207,10 +207,8 @@ def probe_images(bundle_dir: str | Path, recording: str | Path, index: int = 0):
 def write_self_test(bundle_dir: str | Path, rgb, depth, source: str | None = None) -> dict:
     """probe.npz and model.json's ``self_test`` entry, with the probe's result on this machine
     (``source``: where the probe input came from, recorded beside it)."""
-    import json
-
     from edge import cpu
-    from edge.infer.bundle import load_bundle
+    from edge.infer.bundle import load_bundle, write_model_json
     from edge.infer.selftest import make_probe, run_probe
     from edge.infer.session import create_session
 
@@ -220,29 +218,18 @@ def write_self_test(bundle_dir: str | Path, rgb, depth, source: str | None = Non
     entry["checked_on"] = {"cpu": cpu.describe(), "label_agreement_fused": run_probe(b, sess).agreement}
     if source is not None:
         entry["probe_source"] = source
-    meta = json.loads((b.path / "model.json").read_text())
-    meta["self_test"] = entry
-    _write_json(b.path / "model.json", meta)
+    write_model_json(b.path, dict(b.meta, self_test=entry))
     return entry
-
-
-def _write_json(path: Path, obj) -> None:
-    import json
-
-    from edge.atomic import atomic_write
-
-    atomic_write(path, json.dumps(obj, indent=1))
 
 
 def requantize_bundle(src: str | Path, out: str | Path, probe_recording: str | Path, probe_frame: int = 0) -> dict:
     """Copy a QDQ INT8 bundle to ``out`` with its weights within +-64 (reduce_weight_range), and
     give it a self-test probe; returns what changed (also written into model.json)."""
-    import json
     import shutil
 
     import onnx
 
-    from edge.infer.bundle import load_bundle
+    from edge.infer.bundle import load_bundle, read_model_json, write_model_json
 
     src, out = Path(src), Path(out)
     b = load_bundle(src)
@@ -255,7 +242,7 @@ def requantize_bundle(src: str | Path, out: str | Path, probe_recording: str | P
         shutil.copy2(src / "model.json", out / "model.json")
     counts = reduce_weight_range(model)
     onnx.save(model, str(out / b.onnx_path.name))
-    meta = json.loads((out / "model.json").read_text())
+    meta = read_model_json(out)
     meta["weights_storage"] = (f"int8 (static QDQ: per-channel int8 weights within +-{REDUCED_WEIGHT_MAX}, "
                                "uint8 activations)")
     meta["model_bytes"] = (out / b.onnx_path.name).stat().st_size
@@ -263,7 +250,7 @@ def requantize_bundle(src: str | Path, out: str | Path, probe_recording: str | P
     q["weight_range"] = {"before": before, "after": weight_range(model), "weights": counts["weights"],
                          "biases": counts["biases"],
                          "why": "pmaddubsw on x86 without VNNI saturates 16-bit pair sums beyond +-64 weights"}
-    _write_json(out / "model.json", meta)
+    write_model_json(out, meta)
     rgb, depth = probe_images(out, probe_recording, probe_frame)
     entry = write_self_test(out, rgb, depth, source=f"{probe_recording} frame {probe_frame}")
     return {"weight_range": q["weight_range"], "self_test": entry}

@@ -1,4 +1,5 @@
-"""Model bundles: model.onnx + model.json (docs/model-bundle.md), loaded and checked up front.
+"""Model bundles: model.onnx + model.json (docs/model-bundle.md), loaded and checked up front, and
+model.json written (the export and the tools that amend a bundle write it through write_model_json).
 
 Everything that can be wrong with a bundle is found when the graph starts, never mid-flight:
 a missing or corrupt file, a model.json without a key, ONNX inputs that do not match what
@@ -88,16 +89,21 @@ def _input_spec(d: dict, where: str) -> InputSpec:
     return InputSpec(name=name, channels=ch, mean=mean, std=std, scale=scale)
 
 
-def load_bundle(path: str | Path) -> ModelBundle:
-    """Read and validate model.json (docs/model-bundle.md); the ONNX graph is checked by check_onnx_io."""
+def bundle_folder(path: str | Path) -> Path:
+    """The bundle folder ``path`` names (the folder itself, or its model.json); it must exist."""
     p = Path(path)
     if p.is_file() and p.name == "model.json":
         p = p.parent
-    mj = p / "model.json"
     if not p.exists():
         raise BundleError(f"{p}: model bundle not found")
     if not p.is_dir():
         raise BundleError(f"{p}: not a model bundle (a bundle is a folder holding model.onnx and model.json)")
+    return p
+
+
+def read_model_json(folder: str | Path) -> dict[str, Any]:
+    """The parsed model.json of a bundle folder, as it stands (not yet validated)."""
+    mj = Path(folder) / "model.json"
     try:
         meta = json.loads(mj.read_text())
     except FileNotFoundError:
@@ -110,7 +116,22 @@ def load_bundle(path: str | Path) -> ModelBundle:
         raise BundleError(f"{mj}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
         raise BundleError(f"{mj}: expected a JSON object")
-    where = str(mj)
+    return meta
+
+
+def write_model_json(folder: str | Path, meta: dict[str, Any]) -> Path:
+    """Write ``meta`` as the bundle's model.json, stamped with this format and version (the first keys),
+    atomically: a graph starting meanwhile reads the old file or the new one, never half of it."""
+    from ..atomic import atomic_write
+
+    doc: dict[str, Any] = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION}
+    doc.update((k, v) for k, v in meta.items() if k not in doc)
+    mj = Path(folder) / "model.json"
+    atomic_write(mj, json.dumps(doc, indent=1))
+    return mj
+
+
+def _check_format(meta: dict, where: str) -> None:
     if meta.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{where}: format is {meta.get('format')!r}, expected {BUNDLE_FORMAT!r}")
     try:
@@ -119,16 +140,27 @@ def load_bundle(path: str | Path) -> ModelBundle:
         raise BundleError(f"{where}: version: expected an integer, got {meta.get('version')!r}") from None
     if version > BUNDLE_VERSION:
         raise BundleError(f"{where}: bundle version {version} is newer than this runtime reads ({BUNDLE_VERSION})")
+
+
+def _classes(meta: dict, where: str) -> ClassTable:
     try:
-        classes = table_from_dict(_req(meta, "classes", where))
+        return table_from_dict(_req(meta, "classes", where))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise BundleError(f"{where}: classes: malformed class table ({exc})") from None
+
+
+def _input_size(meta: dict, where: str) -> tuple[int, int]:
     size = _req(meta, "input_size", where)
     if not (isinstance(size, list) and len(size) == 2 and all(isinstance(x, int) for x in size)):
         raise BundleError(f"{where}: input_size: expected [W, H], got {size!r}")
     width, height = size
     if width < 8 or height < 8:
         raise BundleError(f"{where}: input_size: {width}x{height} is too small")
+    return width, height
+
+
+def _inputs(meta: dict, where: str, width: int, height: int) -> tuple[InputSpec, InputSpec | None]:
+    """The rgb input and the depth input (None for an RGB-only model), each at input_size."""
     inputs = _req(meta, "inputs", where)
     if not isinstance(inputs, list) or not inputs:
         raise BundleError(f"{where}: inputs: expected a list of input tensors")
@@ -138,48 +170,68 @@ def load_bundle(path: str | Path) -> ModelBundle:
         specs[spec.name] = spec
     if "rgb" not in specs:
         raise BundleError(f"{where}: inputs: no input named 'rgb' (got {sorted(specs)})")
-    rgb = specs["rgb"]
-    depth = next((s for n, s in specs.items() if n != "rgb"), None)
-    for name, s in specs.items():
+    for name in specs:
         shape = next(d["shape"] for d in inputs if d.get("name") == name)
         if shape[2:] != [height, width]:
             raise BundleError(f"{where}: inputs '{name}' has shape {shape}, input_size says {width}x{height}")
-    enc = ranges = None
-    if depth is not None:
-        de = _req(meta, "depth_encoding", where)
-        if not isinstance(de, dict):
-            raise BundleError(f"{where}: depth_encoding: expected an object")
-        name = de.get("name")
-        if not isinstance(name, str) or name not in DEPTH_ENCODINGS:
-            raise BundleError(f"{where}: depth_encoding.name: {name!r} is not an encoding this runtime computes "
-                              f"(expected one of {', '.join(DEPTH_ENCODINGS)})")
-        enc = DEPTH_ENCODINGS[name]
-        ranges = de.get("ranges")
-        if enc != "gupta" and not isinstance(ranges, dict):
-            raise BundleError(f"{where}: depth_encoding.ranges: the '{name}' encoding needs its training ranges")
-        if isinstance(ranges, dict):
-            from ..depth.hha import HhaRanges
+    return specs["rgb"], next((s for n, s in specs.items() if n != "rgb"), None)
 
-            try:
-                HhaRanges.from_dict(ranges)
-            except (ValueError, TypeError) as exc:
-                raise BundleError(f"{where}: depth_encoding.ranges: {exc}") from None
-        want_ch = 2 if enc == "ha" else 3
-        if depth.channels != want_ch:
-            raise BundleError(f"{where}: input '{depth.name}' has {depth.channels} channels, encoding '{name}' has {want_ch}")
+
+def _depth_encoding(meta: dict, where: str, depth: InputSpec) -> tuple[str, dict[str, float] | None]:
+    """The edge.depth.hha encoding that feeds ``depth`` and its training ranges."""
+    de = _req(meta, "depth_encoding", where)
+    if not isinstance(de, dict):
+        raise BundleError(f"{where}: depth_encoding: expected an object")
+    name = de.get("name")
+    if not isinstance(name, str) or name not in DEPTH_ENCODINGS:
+        raise BundleError(f"{where}: depth_encoding.name: {name!r} is not an encoding this runtime computes "
+                          f"(expected one of {', '.join(DEPTH_ENCODINGS)})")
+    enc = DEPTH_ENCODINGS[name]
+    ranges = de.get("ranges")
+    if enc != "gupta" and not isinstance(ranges, dict):
+        raise BundleError(f"{where}: depth_encoding.ranges: the '{name}' encoding needs its training ranges")
+    if isinstance(ranges, dict):
+        from ..depth.hha import HhaRanges
+
+        try:
+            HhaRanges.from_dict(ranges)
+        except (ValueError, TypeError) as exc:
+            raise BundleError(f"{where}: depth_encoding.ranges: {exc}") from None
+    want_ch = 2 if enc == "ha" else 3
+    if depth.channels != want_ch:
+        raise BundleError(f"{where}: input '{depth.name}' has {depth.channels} channels, encoding '{name}' has {want_ch}")
+    return enc, ranges
+
+
+def _output(meta: dict, where: str) -> tuple[str, str]:
+    """The output tensor's name and kind (logits or labels)."""
     outputs = _req(meta, "outputs", where)
     if not isinstance(outputs, list) or not outputs or not isinstance(outputs[0], dict) or "name" not in outputs[0]:
         raise BundleError(f"{where}: outputs: expected a list with the logits tensor")
     if not isinstance(meta.get("onnx", "model.onnx"), str):
         raise BundleError(f"{where}: onnx: expected a file name, got {meta.get('onnx')!r}")
     out = outputs[0]
-    kind = str(out.get("kind", "labels" if out["name"] == "labels" else "logits"))
+    return str(out["name"]), str(out.get("kind", "labels" if out["name"] == "labels" else "logits"))
+
+
+def load_bundle(path: str | Path) -> ModelBundle:
+    """Read and validate model.json (docs/model-bundle.md); the ONNX graph is checked by check_onnx_io."""
+    p = bundle_folder(path)
+    meta = read_model_json(p)
+    where = str(p / "model.json")
+    _check_format(meta, where)
+    classes = _classes(meta, where)
+    width, height = _input_size(meta, where)
+    rgb, depth = _inputs(meta, where, width, height)
+    enc, ranges = _depth_encoding(meta, where, depth) if depth is not None else (None, None)
+    output_name, output_kind = _output(meta, where)
     arch = meta.get("architecture", {})
     arch_name = str(arch.get("arch", "?")) if isinstance(arch, dict) else str(arch)
     model_id = str(meta.get("model_id") or meta.get("run") or p.name)
     bundle = ModelBundle(
         path=p, meta=meta, model_id=model_id, architecture=arch_name, classes=classes, width=width, height=height,
-        rgb=rgb, depth=depth, depth_encoding=enc, depth_ranges=ranges, output_name=str(out["name"]), output_kind=kind,
+        rgb=rgb, depth=depth, depth_encoding=enc, depth_ranges=ranges, output_name=output_name,
+        output_kind=output_kind,
     )
     if not bundle.onnx_path.exists():
         raise BundleError(f"{bundle.onnx_path}: missing file (model.json names it)")
