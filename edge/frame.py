@@ -108,31 +108,61 @@ def readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _describe(a: Any) -> str:
+    if isinstance(a, np.ndarray):
+        return f"{a.dtype} array of shape {a.shape}"
+    return type(a).__name__
+
+
+def check_shape(a: np.ndarray, shape: tuple[int, int], where: str, against: str = "") -> None:
+    """``a``'s first two axes are ``shape`` (HxW); ``against`` says what the size must match."""
+    if a.shape[:2] != shape:
+        raise FrameError(f"{where}: expected {shape[0]}x{shape[1]} (HxW){against}, got {a.shape[0]}x{a.shape[1]}")
+
+
 def check_rgb(rgb: np.ndarray, shape: tuple[int, int], where: str = "rgb") -> None:
     if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise FrameError(f"{where}: expected uint8 HxWx3, got {_describe(rgb)}")
-    if rgb.shape[:2] != shape:
-        raise FrameError(f"{where}: expected {shape[0]}x{shape[1]} (HxW), got {rgb.shape[0]}x{rgb.shape[1]}")
+    check_shape(rgb, shape, where)
+
+
+def check_depth_array(depth: Any, where: str = "depth", dtypes: tuple = (np.float32,)) -> np.ndarray:
+    """An HxW array of metres in one of ``dtypes``, returned as it is."""
+    if not isinstance(depth, np.ndarray) or depth.dtype not in dtypes or depth.ndim != 2:
+        hint = (" (integer sensor units? divide by the depth scale first)"
+                if isinstance(depth, np.ndarray) and depth.dtype.kind in "ui" else "")
+        raise FrameError(f"{where}: expected float32 HxW metres, got {_describe(depth)}{hint}")
+    return depth
 
 
 def check_depth(depth: np.ndarray, shape: tuple[int, int], where: str = "depth") -> None:
-    if not isinstance(depth, np.ndarray) or depth.dtype != np.float32 or depth.ndim != 2:
-        raise FrameError(f"{where}: expected float32 HxW metres, got {_describe(depth)}")
-    if depth.shape != shape:
-        raise FrameError(f"{where}: expected {shape[0]}x{shape[1]} (HxW), got {depth.shape[0]}x{depth.shape[1]}")
+    check_depth_array(depth, where)
+    check_shape(depth, shape, where)
 
 
 def check_labels(labels: np.ndarray, shape: tuple[int, int], where: str = "labels") -> None:
     if not isinstance(labels, np.ndarray) or labels.dtype != np.uint8 or labels.ndim != 2:
         raise FrameError(f"{where}: expected uint8 HxW class ids, got {_describe(labels)}")
-    if labels.shape != shape:
-        raise FrameError(f"{where}: expected {shape[0]}x{shape[1]} (HxW), got {labels.shape[0]}x{labels.shape[1]}")
+    check_shape(labels, shape, where)
 
 
-def _describe(a: Any) -> str:
-    if isinstance(a, np.ndarray):
-        return f"{a.dtype} array of shape {a.shape}"
-    return type(a).__name__
+def unit_vector3(v: Any) -> np.ndarray | None:
+    """v as a float64 unit 3-vector, or None when it is not a finite, non-zero 3-vector."""
+    g = np.asarray(v, np.float64)
+    n = float(np.linalg.norm(g)) if g.shape == (3,) else 0.0
+    if g.shape != (3,) or not math.isfinite(n) or n < 1e-9:
+        return None
+    return g / n
+
+
+def check_gravity(gravity: Any) -> np.ndarray | None:
+    """Gravity in the camera frame as a unit vector, or None (unknown: to be estimated)."""
+    if gravity is None:
+        return None
+    g = unit_vector3(np.asarray(gravity, np.float64).reshape(-1))
+    if g is None:
+        raise FrameError(f"gravity: expected a non-zero 3-vector in the camera frame, got {gravity!r}")
+    return g
 
 
 # Fields a stage may set with derive(); everything else is fixed at the source.
@@ -186,13 +216,9 @@ class Frame:
         check_depth(depth, shape)
         if gt_labels is not None:
             check_labels(gt_labels, shape, "gt_labels")
-        g = None
-        if gravity is not None:
-            g = np.asarray(gravity, dtype=np.float64).reshape(-1)
-            n = float(np.linalg.norm(g)) if g.shape == (3,) else 0.0
-            if g.shape != (3,) or not np.isfinite(n) or n < 1e-9:
-                raise FrameError(f"gravity: expected a non-zero 3-vector, got {gravity!r}")
-            g = readonly(g / n)
+        g = check_gravity(gravity)
+        if g is not None:
+            g = readonly(g)
         p = None
         if pose is not None:
             p = np.asarray(pose, dtype=np.float64)

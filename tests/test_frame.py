@@ -50,6 +50,33 @@ def test_bad_source_arrays_are_clear_errors(small_intrinsics, kw, msg):
         Frame.create(**base)
 
 
+def test_the_frame_and_the_depth_math_word_a_bad_input_alike(small_intrinsics):
+    from edge.depth import shared
+
+    base = dict(seq=0, source_id="t", intrinsics=small_intrinsics, rgb=np.zeros((48, 64, 3), np.uint8),
+                depth=np.zeros((48, 64), np.float32))
+    messages = []
+    for bad in [dict(gravity=(0, 0, 0)), dict(gravity=(1, np.nan, 0)), dict(depth=np.zeros((48, 64), np.uint16))]:
+        with pytest.raises(FrameError) as frame_err:
+            Frame.create(**dict(base, **bad))
+        with pytest.raises(FrameError) as depth_err:
+            if "gravity" in bad:
+                shared.check_gravity(bad["gravity"])
+            else:
+                shared.check_depth(bad["depth"], small_intrinsics)
+        assert str(frame_err.value) == str(depth_err.value)
+        messages.append(str(frame_err.value))
+    assert messages[0] == "gravity: expected a non-zero 3-vector in the camera frame, got (0, 0, 0)"
+    assert messages[2] == ("depth: expected float32 HxW metres, got uint16 array of shape (48, 64) "
+                           "(integer sensor units? divide by the depth scale first)")
+    # the frame carries float32 only; the depth math also takes float64
+    with pytest.raises(FrameError, match="got float64"):
+        Frame.create(**dict(base, depth=np.zeros((48, 64), np.float64)))
+    assert shared.check_depth(np.ones((48, 64)), small_intrinsics).dtype == np.float64
+    with pytest.raises(FrameError, match=r"depth: expected 48x64 \(HxW\) to match the intrinsics, got 40x64"):
+        shared.check_depth(np.ones((40, 64), np.float32), small_intrinsics)
+
+
 def test_gravity_is_normalised(frame_factory, small_intrinsics):
     f = Frame.create(seq=0, source_id="t", intrinsics=small_intrinsics, rgb=np.zeros((48, 64, 3), np.uint8),
                      depth=np.zeros((48, 64), np.float32), gravity=(0, 2, 0))

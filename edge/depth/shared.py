@@ -10,7 +10,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..frame import FrameError, Intrinsics
+from ..frame import FrameError, Intrinsics, check_shape
+from ..frame import check_depth_array as check_frame_depth_array
+from ..frame import check_gravity, unit_vector3  # noqa: F401 - the frame's checks, offered here with the rest
 
 ENCODINGS = ("gupta", "normalized", "ha")
 ANGLE_RADIUS = 3  # 7x7 window for the angle channel
@@ -19,6 +21,8 @@ FLOOR_FALLBACK_CM = (-90.0, -130.0)  # lowest point above -90 cm -> assume a flo
 MIN_GRAVITY_NORMALS = 500
 #: median valid depth beyond this is not metres (a depth camera does not see 150 m)
 PLAUSIBLE_MEDIAN_M = 150.0
+#: what HHA and the cleanup accept as depth (the frame itself carries float32)
+DEPTH_DTYPES = (np.float32, np.float64)
 #: the smallest image side HHA is computed for (a 1-pixel side has no neighbourhood to fit)
 MIN_SIDE = 2
 
@@ -74,19 +78,13 @@ def floor_or_fallback(lowest_cm: float) -> float:
 
 def check_depth_array(depth_m: Any, where: str = "depth") -> np.ndarray:
     """A float32 or float64 HxW array (metres), returned as it is."""
-    if not isinstance(depth_m, np.ndarray) or depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
-        desc = f"{depth_m.dtype} array of shape {depth_m.shape}" if isinstance(depth_m, np.ndarray) else type(depth_m).__name__
-        hint = " (integer sensor units? divide by the depth scale first)" if isinstance(depth_m, np.ndarray) and depth_m.dtype.kind in "ui" else ""
-        raise FrameError(f"{where}: expected float32 HxW metres, got {desc}{hint}")
-    return depth_m
+    return check_frame_depth_array(depth_m, where, DEPTH_DTYPES)
 
 
 def check_depth(depth_m: Any, intrinsics: Intrinsics, where: str = "depth") -> np.ndarray:
     """Type, shape, size and unit checks for HHA; returns the array itself (float32 or float64)."""
     check_depth_array(depth_m, where)
-    if depth_m.shape != intrinsics.shape:
-        raise FrameError(f"{where}: expected {intrinsics.height}x{intrinsics.width} (HxW) to match the intrinsics, "
-                         f"got {depth_m.shape[0]}x{depth_m.shape[1]}")
+    check_shape(depth_m, intrinsics.shape, where, " to match the intrinsics")
     if min(depth_m.shape) < MIN_SIDE:
         raise FrameError(f"{where}: {depth_m.shape[1]}x{depth_m.shape[0]} is too small for HHA "
                          f"(at least {MIN_SIDE}x{MIN_SIDE} pixels)")
@@ -108,22 +106,3 @@ def check_missing(missing: Any, shape: tuple[int, int]) -> np.ndarray | None:
         got = missing.shape if isinstance(missing, np.ndarray) else type(missing).__name__
         raise FrameError(f"missing: expected a bool mask of {shape[0]}x{shape[1]} (HxW), got {got}")
     return missing.astype(bool, copy=False)
-
-
-def unit_vector3(v: Any) -> np.ndarray | None:
-    """v as a float64 unit 3-vector, or None when it is not a finite, non-zero 3-vector."""
-    g = np.asarray(v, np.float64)
-    n = float(np.linalg.norm(g)) if g.shape == (3,) else 0.0
-    if g.shape != (3,) or not math.isfinite(n) or n < 1e-9:
-        return None
-    return g / n
-
-
-def check_gravity(gravity: Any) -> np.ndarray | None:
-    """Gravity in the camera frame as a unit vector, or None (to be estimated)."""
-    if gravity is None:
-        return None
-    g = unit_vector3(np.asarray(gravity, np.float64).reshape(-1))
-    if g is None:
-        raise FrameError(f"gravity: expected a non-zero 3-vector in the camera frame, got {gravity!r}")
-    return g
