@@ -26,10 +26,10 @@ import numpy as np
 
 from edge.depth.kinect_noise import KinectNoiseConfig
 from edge.frame import Frame, Intrinsics
+from edge.progress import Progress
 from edge.recording import RecordingReader, RecordingWriter
 
 from .camera import Spiral, camera_intrinsics, gravity_in_camera
-from .progress import Progress
 
 #: frame period written into the timestamps (the Kinect v2 runs at 30 Hz)
 FRAME_NS = 33_333_333

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from edge.classes import SIX
+from edge.progress import track
 from edge.recording.codec import read_png
 
 from .metrics import FOUR_NAMES, VOID, confusion, merge_to_four, summarize
@@ -82,13 +83,7 @@ def markdown(rep: dict, frames: int, root: str) -> str:
 
 def label_images(refs, readers, every: int = 1, progress: bool = False):
     """The label images of ``refs`` (every ``every``-th), read without decoding RGB or depth."""
-    picked = refs[:: max(1, every)]
-    it = picked
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(picked, desc="ceiling", unit="frame")
-    for ref in it:
+    for ref in track(refs[:: max(1, every)], label="ceiling", enabled=progress):
         reader = readers[ref.recording]
         path = Path(ref.recording) / reader.entries[ref.index]["labels"]
         gt = read_png(path, "label8")

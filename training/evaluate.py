@@ -8,6 +8,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from edge.progress import Progress, track
+
 from . import config as config_mod
 from .data import SampleConfig, index_frames, select_split
 from .dataset import SegDataset
@@ -67,10 +69,8 @@ def evaluate(run_dir: str | Path, data: str | None = None, which: str = "test", 
                     depth_noise(noise_name), meta["normalisation"], None, cfg.run.seed)
     train_species = set(meta["training_data"]["train"]["species"])
     ev = Evaluator(list(meta["classes"]["names"]))
-    from tqdm import tqdm
-
     with torch.no_grad():
-        for batch in tqdm(DataLoader(ds, batch_size), desc="eval", disable=not progress, unit="batch"):
+        for batch in track(DataLoader(ds, batch_size), label="eval", unit="batches", enabled=progress):
             pred = predict(batch["rgb"], batch["depth"]).astype(np.uint8)
             for k, i in enumerate(batch["index"].tolist()):
                 group = "in_species" if chosen[i].species in train_species else "out_of_species"
@@ -124,8 +124,6 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, noise: bool = False, l
     """Metrics of a model bundle on labelled recordings, through the edge graph as it runs on the robot:
     the synthetic replay source (Kinect v2 noise if ``noise``), cleanup, hha and infer with onnxruntime's
     default settings (self-test included). Per-species totals under ``groups``."""
-    from tqdm import tqdm
-
     from edge.config import instantiate, load_config
     from edge.infer.bundle import load_bundle
     from edge.runner import Graph, GraphOptions, GraphRunner
@@ -156,7 +154,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, noise: bool = False, l
                                   f"synthetic.noise={str(noise).lower()}", f'hha.bundle="{b.path}"',
                                   f'infer.bundle="{b.path}"', f"infer.threads={threads}"] + list(overrides or []))
                for rec in recs]
-    bar = tqdm(total=None, desc="eval", unit="frame", disable=not progress)
+    bar = Progress(None, label="eval", unit="frames", enabled=progress)
     for rec, cfg in zip(recs, configs):
         meta = json.loads((rec / "meta.json").read_text())
         group = str(meta.get("species", rec.name))

@@ -30,6 +30,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from edge.progress import Progress
+
 from . import models
 from .config import TrainConfig, to_toml
 from .data import SampleConfig, class_table, index_frames, split, summarize_refs
@@ -322,8 +324,6 @@ class Trainer:
         return [float(t.item()) for t in out]
 
     def train_epoch(self, net, opt, ds, phase, epoch, epochs, weights):
-        from tqdm import tqdm
-
         net.train()
         if self.cfg.schedule.freeze_bn:
             for m in net.modules():
@@ -333,8 +333,8 @@ class Trainer:
         dl = self.loader(ds, phase, epoch)
         limit = self.cfg.schedule.max_steps_per_epoch
         n = min(len(dl), limit) if limit else len(dl)
-        bar = tqdm(total=n, desc=f"{phase} {epoch + 1}/{epochs}", disable=not self.progress, unit="batch",
-                   mininterval=1.0, leave=False)
+        bar = Progress(n, label=f"{phase} {epoch + 1}/{epochs}", unit="batches", enabled=self.progress,
+                       min_interval_s=1.0, leave=False)
         for batch in dl:
             if limit and steps >= limit:
                 break
@@ -349,8 +349,8 @@ class Trainer:
             total += float(loss.detach())
             steps += 1
             seen += labels.shape[0]
-            bar.update(1)
             bar.set_postfix(loss=f"{total / steps:.3f}")
+            bar.update(1)
         bar.close()
         return (total / steps if steps else None), steps, seen
 

@@ -9,6 +9,7 @@ from contextlib import contextmanager
 from ..config import ConfigError, instantiate, load_config
 from ..metrics import GraphMetrics, format_drops, format_table
 from ..optional import missing_module_hint
+from ..progress import LiveLine
 
 
 def add_config_args(p) -> None:
@@ -83,7 +84,7 @@ class StatusLine:
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled
-        self.shown = False
+        self._line = LiveLine(enabled=enabled)
 
     def __call__(self, m: GraphMetrics) -> None:
         if not self.enabled:
@@ -95,13 +96,10 @@ class StatusLine:
         acc = f"  acc {q['tree_accuracy']:.3f}" if "tree_accuracy" in q else ""
         leaf = q.get("class_fractions", {}).get("leaf")
         leaf = f"  leaf {100 * leaf:.0f}%" if leaf is not None else ""
-        sys.stderr.write(f"\r\x1b[K{s['frames']} frames  {fps} fps  drops {format_drops(s)}  latency p50 {lat} ms{acc}{leaf}")
-        sys.stderr.flush()
-        self.shown = True
+        self._line.show(f"{s['frames']} frames  {fps} fps  drops {format_drops(s)}  latency p50 {lat} ms{acc}{leaf}")
 
     def done(self) -> None:
-        if self.shown:
-            sys.stderr.write("\n")
+        self._line.end()
 
 
 def run_graph(cfg, args) -> int:

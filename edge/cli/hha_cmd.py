@@ -10,10 +10,10 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 from ..atomic import atomic_write
+from ..progress import Progress
 
 
 def register(sub) -> None:
@@ -193,26 +193,6 @@ def _jobs(args) -> list[dict]:
                  scale=args.depth_scale) for f in files]
 
 
-class Progress:
-    """A one-line progress bar on stderr: done/total, rate, time left."""
-
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.enabled, self.t0, self.done = total, enabled, time.monotonic(), 0
-
-    def step(self) -> None:
-        self.done += 1
-        if not self.enabled:
-            return
-        el = time.monotonic() - self.t0
-        rate = self.done / el if el > 0 else 0.0
-        left = (self.total - self.done) / rate if rate > 0 else 0.0
-        n = 30 * self.done // max(1, self.total)
-        sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {self.done}/{self.total}  {rate:.1f} frames/s  {left:.0f} s left")
-        if self.done == self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
 def main(args) -> int:
     try:
         jobs = _jobs(args)
@@ -231,7 +211,7 @@ def _batch(jobs: list[dict], args) -> int:
     from concurrent.futures import ProcessPoolExecutor
 
     n = args.jobs or os.cpu_count() or 1
-    prog = Progress(len(jobs), enabled=sys.stderr.isatty())
+    prog = Progress(len(jobs), label="hha", enabled=sys.stderr.isatty())
     errors = []
     for j in jobs:
         j["args"] = _PicklableArgs(args)
@@ -240,13 +220,14 @@ def _batch(jobs: list[dict], args) -> int:
         for j, err in zip(jobs, results):
             if err:
                 errors.append(err)
-            prog.step()
+            prog.update()
     else:
         with ProcessPoolExecutor(max_workers=n, initializer=_worker_init) as ex:
             for err in ex.map(convert_one, jobs, chunksize=1):
                 if err:
                     errors.append(err)
-                prog.step()
+                prog.update()
+    prog.close()
     for e in errors[:10]:
         print(f"arborseg: error: {e}", file=sys.stderr)
     print(f"{len(jobs) - len(errors)} of {len(jobs)} frames written to {args.out}", file=sys.stderr)
