@@ -1,6 +1,10 @@
 import os
+import queue
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +23,61 @@ def arborseg(*args, timeout=120, check=False, env=None, **kw):
     if check and p.returncode != 0:
         raise AssertionError(f"arborseg {' '.join(map(str, args))} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
     return p
+
+
+class Lines:
+    """A child process's text stream read line by line in the background, so that a test can wait
+    for one line (a timeline anchored on what the child does, not on how long it took to start)
+    while the pipe never fills, and still has every line afterwards."""
+
+    def __init__(self, stream) -> None:
+        self._queue: queue.Queue = queue.Queue()
+        self.seen: list[str] = []
+        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+
+    def _pump(self, stream) -> None:
+        for line in stream:
+            self._queue.put(line)
+        self._queue.put(None)
+
+    def _next(self, end: float) -> str | None:
+        """The next line; None once the stream has ended or the time ``end`` (monotonic) has passed."""
+        try:
+            line = self._queue.get(timeout=max(0.0, end - time.monotonic()))
+        except queue.Empty:
+            return None
+        if line is None:
+            self._queue.put(None)  # the end stays visible to the next call
+            return None
+        self.seen.append(line)
+        return line
+
+    def wait_for(self, matches, timeout: float = 30.0) -> str:
+        """The first line (from here on) for which ``matches(line)`` holds."""
+        end = time.monotonic() + timeout
+        while (line := self._next(end)) is not None:
+            if matches(line):
+                return line
+        raise AssertionError(f"no such line within {timeout:.0f} s; read so far:\n{''.join(self.seen)[-3000:]}")
+
+    def text(self, timeout: float = 10.0) -> str:
+        """Every line, once the stream has ended (the child exited)."""
+        end = time.monotonic() + timeout
+        while self._next(end) is not None:
+            pass
+        return "".join(self.seen)
+
+
+def interrupt(proc: subprocess.Popen, out: Lines, err: Lines, timeout: float = 60.0) -> tuple[str, str]:
+    """SIGINT a running `arborseg run` (as an operator stops it: drain, flush, exit 0); its stdout and stderr."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    return out.text(), err.text()
 
 
 @pytest.fixture

@@ -39,7 +39,10 @@ def test_bench_host_json_and_spinners_gone():
     assert r["name"] == "host" and r["cores"] == cores and r["spinners"] == max(1, cores - 1)
     for phase in ("alone", "others_busy"):
         ph = r[phase]
-        assert ph["n"] > 20 and 0 < ph["wall_median_ms"] <= ph["wall_p99_ms"] <= ph["wall_max_ms"]
+        assert 0 < ph["wall_median_ms"] <= ph["wall_p99_ms"] <= ph["wall_max_ms"]
+        # it sampled the whole phase: calls at its own pace (the median call + the 5 ms pause), a third
+        # of that at least, however slow the host ran the work
+        assert ph["n"] >= (600 / (ph["wall_median_ms"] + 5.0)) / 3, ph
         assert 0 < ph["cpu_median_ms"] <= ph["wall_median_ms"] * 1.05  # one thread: CPU never far above wall
     assert r["others_busy"]["spinners_running"] == r["spinners"]  # the load lasted the whole phase
     assert r["median_ms"] == r["others_busy"]["wall_median_ms"]

@@ -39,10 +39,11 @@ def test_block_put_gives_up_when_stopped():
     mb = Mailbox("e", capacity=1, policy="block")
     mb.put(1)
     stop = threading.Event()
-    threading.Timer(0.1, stop.set).start()
-    t0 = time.monotonic()
-    assert mb.put(2, stop=stop) is False
-    assert time.monotonic() - t0 < 2
+    stopped_at = []
+    threading.Timer(0.1, lambda: (stopped_at.append(time.monotonic()), stop.set())).start()
+    assert mb.put(2, stop=stop, poll_s=0.05) is False
+    # it gives up at its next look at the stop flag: within a few polls of the stop, however late the timer ran
+    assert time.monotonic() - stopped_at[0] < 20 * 0.05
 
 
 class ListSource:
@@ -128,16 +129,17 @@ def test_live_source_drops_at_the_slow_stage_and_counts(frame_factory):
 
 
 @pytest.mark.parametrize("mode", ["threaded", "sequential"])
-def test_stage_exception_stops_graph_and_names_stage(frame_factory, mode):
+def test_stage_exception_stops_graph_and_names_stage(frame_factory, mode, caplog):
     frames = [frame_factory(i) for i in range(1000)]
     src = ListSource(frames)
     sink = Collect()
     g = Graph(("src", src), [("ok", Slow(0)), ("hha", Boom(at=5))], [("out", sink)])
-    t0 = time.monotonic()
     with pytest.raises(GraphError, match="stage 'hha' failed: RuntimeError: kaboom") as ei:
         GraphRunner(g, GraphOptions(mode=mode)).run()
     assert ei.value.stage == "hha"
-    assert time.monotonic() - t0 < 10
+    # the failure ended the graph by itself: no drain was cut short, no thread left behind
+    cut = [r.message for r in caplog.records if "drain took longer" in r.message or "abandoned" in r.message]
+    assert cut == []
     assert src.i < 1000 and getattr(src, "closed", False)
     assert sink.seqs == list(range(5))
 
@@ -204,7 +206,7 @@ def test_runner_reports_cpu_time_of_each_stage_apart_from_wall_time(frame_factor
     g = Graph(("src", ListSource(frames)), [("sleeps", Slow(0.02)), ("spins", Spin(0.01))], [("out", Collect())])
     st = GraphRunner(g, GraphOptions(mode=mode, queue_size=2)).run()["stages"]
     # waiting costs wall time but no CPU; working costs both
-    assert st["sleeps"]["p50_ms"] >= 20.0 and st["sleeps"]["cpu_p50_ms"] < 5.0
+    assert st["sleeps"]["p50_ms"] >= 20.0 and st["sleeps"]["cpu_p50_ms"] < 0.25 * st["sleeps"]["p50_ms"]
     assert st["spins"]["cpu_p50_ms"] >= 10.0 and st["spins"]["p50_ms"] >= st["spins"]["cpu_p50_ms"] - 0.5
     assert st["out"]["cpu_p50_ms"] is not None and st["src"]["cpu_p50_ms"] is None
 
@@ -219,7 +221,8 @@ def test_runner_does_not_spin_while_the_graph_drains(frame_factory):
     s = GraphRunner(g, GraphOptions(mode="threaded", queue_size=4)).run()
     cpu = time.process_time() - c0
     assert s["frames"] == 3 and s["elapsed_s"] >= 0.75
-    assert cpu < 0.25, f"the runner used {cpu:.2f} s of CPU while its stages slept for 0.75 s"
+    # a loop that spins holds a core for the whole drain (CPU ~ wall); waiting costs a small fraction of it
+    assert cpu < 0.3 * s["elapsed_s"], f"the runner used {cpu:.2f} s of CPU while its stages slept for {s['elapsed_s']:.2f} s"
 
 
 def test_latency_parts_split_the_total_exactly(frame_factory):
@@ -271,8 +274,9 @@ def test_runner_shows_where_the_slowest_frames_waited(frame_factory):
     slow = an["slowest_ms"]
     # frame 5 itself (in the call) or the one behind it (queued for the call): either way it is
     # the stalling stage, not the others, and it burnt no CPU there
-    assert slow["wait stalls"] + slow["stalls"] >= 180.0 and slow["stalls cpu"] < 20.0
-    assert slow["a"] < 20.0 and an["median_ms"]["stalls"] < 20.0
+    stall = slow["wait stalls"] + slow["stalls"]
+    assert stall >= 180.0 and slow["stalls cpu"] < 0.1 * stall
+    assert slow["a"] < 0.25 * stall and an["median_ms"]["stalls"] < 0.1 * stall
     line = next(x for x in format_table(s).splitlines() if x.startswith("slowest 1 of 40 frames at out"))
     assert "stalls " in line and "wait stalls" in line
     # the live status line's summary leaves it out (it costs ms per sink over a full window)

@@ -14,8 +14,9 @@ import time
 import numpy as np
 import pytest
 
-from conftest import PY, ROOT, arborseg
-from zenoh_util import PLAIN, free_port, read_json_line, scene_frames, sha, start_publisher, stop
+from conftest import PY, ROOT, Lines, arborseg, interrupt
+from zenoh_util import (PLAIN, first_seq, free_port, read_json_line, receiving_labels, scene_frames, sha,
+                        start_publisher, stop)
 
 
 
@@ -156,27 +157,33 @@ labels_from = "gt"
 @pytest.mark.slow
 def test_publisher_survives_no_subscriber_and_a_subscriber_killed_and_restarted(tmp_path):
     port = free_port()
-    frames, fps = 90, 15  # 6 s of frames
-    pub = subprocess.Popen([PY, "-m", "edge.cli.main", "run", "--config", _run_config(tmp_path, port, frames, fps),
+    fps = 15  # the edge runs until the test stops it
+    pub = subprocess.Popen([PY, "-m", "edge.cli.main", "run", "--config", _run_config(tmp_path, port, 0, fps),
                             "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pub_out, pub_err = Lines(pub.stdout), Lines(pub.stderr)
     try:
         time.sleep(1.0)  # frames go out to nobody
         first = subscribe_proc("--connect", f"tcp/127.0.0.1:{port}", "--duration", 30)
+        Lines(first.stderr).wait_for(receiving_labels)
+        flowing = time.monotonic()
         time.sleep(1.5)
+        killed = time.monotonic()
         first.send_signal(signal.SIGKILL)  # the peer dies without saying goodbye
-        first.communicate(timeout=10)
+        first.wait(timeout=10)
         second = subscribe_proc("--connect", f"tcp/127.0.0.1:{port}", "--frames", 10, "--duration", 20)
         snap = finish(second)
-        out, err = pub.communicate(timeout=30)
     finally:
-        if pub.poll() is None:
-            pub.kill()
-            pub.communicate()
+        out, err = interrupt(pub, pub_out, pub_err)
     assert pub.returncode == 0, err
     summary = json.loads(out)
-    assert summary["frames"] == frames, "the publisher kept consuming every frame"
-    assert snap["streams"]["labels"]["received"] >= 10
-    assert snap["streams"]["labels"]["last_seq"] > 30  # it joined after the first subscriber died
+    zen = summary["stages"]["zenoh"]
+    # the publisher kept consuming: a loaded host may cost a frame or two (the newest frame wins)
+    assert zen["frames"] + summary["drops"] == summary["frames"] and summary["drops"] <= 0.02 * summary["frames"]
+    labels = snap["streams"]["labels"]
+    assert labels["received"] >= 10
+    # it joined after the first subscriber died: what it got was published since, at the pace of this run
+    src_fps = summary["stages"]["scene"]["fps"]
+    assert first_seq(labels) >= 0.8 * src_fps * (killed - flowing), (labels, src_fps, killed - flowing)
 
 
 @pytest.mark.slow

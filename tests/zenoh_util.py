@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -57,6 +58,18 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[str, str]:
         proc.kill()
         out, err = proc.communicate(timeout=5)
     return out, err
+
+
+def receiving_labels(line: str) -> bool:
+    """A status line of `arborseg subscribe` (on stderr with --json) that shows labels arriving."""
+    m = re.match(r"labels\s.*\breceived (\d+)", line)
+    return m is not None and int(m.group(1)) > 0
+
+
+def first_seq(stream: dict) -> int:
+    """The seq of the first sample a subscriber got on a stream sent every frame, from its snapshot
+    (or a little less: the cached sample a late joiner is sent may arrive after newer ones)."""
+    return stream["last_seq"] - (stream["received"] - 1) - stream["seq_gaps"]
 
 
 def scene_frames(n: int, width: int = 64, height: int = 48):
