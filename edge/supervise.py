@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from .backoff import Backoff
 from .frame import Frame
-from .stage import Source, StageContext
+from .stage import Source, StageContext, declared
 
 
 @dataclass
@@ -38,7 +38,7 @@ class ReopeningSource:
     def __init__(self, inner: Source, policy: ReopenPolicy | None = None) -> None:
         self.inner = inner
         self.policy = policy or ReopenPolicy()
-        self.live = getattr(inner, "live", False)
+        self.live = declared(inner).live
         self._reader: threading.Thread | None = None
         self._results: queue.Queue = queue.Queue(maxsize=1)
         self._want = threading.Event()
@@ -124,9 +124,7 @@ class ReopeningSource:
     def interrupt(self) -> None:
         """The graph is stopping: leave any read or reopen loop now."""
         self._closing.set()
-        inner = getattr(self.inner, "interrupt", None)
-        if inner is not None:
-            inner()
+        declared(self.inner).interrupt()
 
     def close(self) -> None:
         self._closing.set()
