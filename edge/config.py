@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from .registry import KINDS, resolve
-from .stage import declared
+from .stage import declared, graph_option_problems
 
 
 class ConfigError(ValueError):
@@ -267,13 +267,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
 
 def _graph_problems(graph: GraphConfig) -> list[str]:
-    problems = []
-    if graph.mode not in ("threaded", "sequential"):
-        problems.append(f"graph.mode: expected 'threaded' or 'sequential', got {graph.mode!r}")
-    if graph.policy not in ("auto", "latest", "block"):
-        problems.append(f"graph.policy: expected 'auto', 'latest' or 'block', got {graph.policy!r}")
-    if graph.chain not in ("threads", "one"):
-        problems.append(f"graph.chain: expected 'threads' or 'one', got {graph.chain!r}")
+    problems = graph_option_problems(graph.mode, graph.policy, graph.chain)
     if graph.reopen not in ("auto", "always", "never"):
         problems.append(f"graph.reopen: expected 'auto', 'always' or 'never', got {graph.reopen!r}")
     if not 0 < graph.stall_s <= 3600:

@@ -24,12 +24,11 @@ from typing import Callable
 from .frame import Frame
 from .mailbox import EOS, Mailbox
 from .metrics import GraphMetrics, latency_parts
-from .stage import Sink, Source, Stage, StageContext, declared, run_in_background
+from .stage import Sink, Source, Stage, StageContext, declared, graph_option_problems, run_in_background
 
 log = logging.getLogger("arborseg.runner")
 
 ABORT_GRACE_S = 5.0
-CHAIN_MODES = ("threads", "one")
 
 
 class GraphError(RuntimeError):
@@ -72,12 +71,9 @@ class GraphRunner:
     def __init__(self, graph: Graph, options: GraphOptions | None = None) -> None:
         self.graph = graph
         self.opt = options or GraphOptions()
-        if self.opt.mode not in ("threaded", "sequential"):
-            raise ValueError(f"graph.mode: expected 'threaded' or 'sequential', got {self.opt.mode!r}")
-        if self.opt.policy not in ("auto", "latest", "block"):
-            raise ValueError(f"graph.policy: expected 'auto', 'latest' or 'block', got {self.opt.policy!r}")
-        if self.opt.chain not in CHAIN_MODES:
-            raise ValueError(f"graph.chain: expected one of {', '.join(CHAIN_MODES)}, got {self.opt.chain!r}")
+        problems = graph_option_problems(self.opt.mode, self.opt.policy, self.opt.chain)
+        if problems:
+            raise ValueError("; ".join(problems))
         self.metrics = GraphMetrics()
         self._stop_source = threading.Event()  # graceful: stop reading, drain the rest
         self._abort = threading.Event()  # hard: everyone leaves now

@@ -61,6 +61,24 @@ class InputPolicy:
 #: a sink that wants only the newest frame (publishers, hint senders)
 NEWEST = InputPolicy("latest", 1)
 
+#: how a graph runs (GraphConfig's mode, policy and chain), checked the same way by the config reader
+#: and by a runner built in code
+GRAPH_MODES = ("threaded", "sequential")
+EDGE_POLICIES = ("auto", "latest", "block")
+CHAIN_MODES = ("threads", "one")
+
+
+def graph_option_problems(mode: str, policy: str, chain: str) -> list[str]:
+    """One message per unknown mode, policy or chain, each starting with its key."""
+    out = []
+    for key, value, allowed in (("mode", mode, GRAPH_MODES), ("policy", policy, EDGE_POLICIES),
+                                ("chain", chain, CHAIN_MODES)):
+        if value not in allowed:
+            choices = ", ".join(f"{a!r}" for a in allowed[:-1]) + f" or {allowed[-1]!r}"
+            out.append(f"graph.{key}: expected {choices}, got {value!r}")
+    return out
+
+
 #: how much lower a background thread runs (nice increment): it takes spare CPU, not the chain's
 BACKGROUND_NICE = 10
 

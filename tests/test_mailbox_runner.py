@@ -118,6 +118,19 @@ def test_replay_graph_is_lossless_and_ordered(frame_factory, mode):
     assert s["stages"]["b"]["frames"] == 50 and s["stages"]["b"]["p50_ms"] >= 1.0
 
 
+def test_runner_built_in_code_checks_its_options_as_the_config_reader_does(frame_factory):
+    from edge.config import ConfigError, load_config
+
+    g = Graph(("src", ListSource([frame_factory(0)])), [], [("out", Collect())])
+    with pytest.raises(ValueError) as got:
+        GraphRunner(g, GraphOptions(mode="fast", chain="two"))
+    assert str(got.value) == ("graph.mode: expected 'threaded' or 'sequential', got 'fast'; "
+                              "graph.chain: expected 'threads' or 'one', got 'two'")
+    with pytest.raises(ConfigError) as cfg:
+        load_config(None, ['graph.mode="fast"', 'graph.chain="two"'])
+    assert str(got.value).split("; ") == [m for m in cfg.value.messages if m.startswith(("graph.mode", "graph.chain"))]
+
+
 def test_live_source_drops_at_the_slow_stage_and_counts(frame_factory):
     frames = [frame_factory(i) for i in range(40)]
     sink = Collect()
