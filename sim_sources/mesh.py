@@ -38,12 +38,19 @@ def leaf_mask(u: np.ndarray, v: np.ndarray, shape: int) -> np.ndarray:
     """True inside the leaf outline. u across (0..1, midrib at 0.5), v along (0 base .. 1 tip).
 
     Shapes (sim_sources.species.LEAF_SHAPES): 0 elliptic, 1 ovate, 2 lanceolate, 3 lobed,
-    4 mitten, 5 deltoid. Half-width w(v) as a fraction of the quad's half-width; mirrored in
-    the GLSL of sim_sources.render (keep both in step).
+    4 mitten, 5 deltoid, 6 palmate. Half-width w(v) as a fraction of the quad's half-width;
+    palmate (maple, plane) is polar instead: five lobes radiating from a point 0.32 up the
+    blade, the basal pair smaller, a notch at the petiole. Mirrored in the GLSL of
+    sim_sources.render (keep both in step).
     """
     u = np.asarray(u, np.float64)
     v = np.asarray(v, np.float64)
     x = np.abs(2.0 * u - 1.0)
+    if shape == 6:
+        dy = (v - 0.32) / 0.68
+        t = np.arctan2(x, dy) / math.pi  # 0 towards the tip, 1 towards the petiole
+        c = np.cos(2.5 * math.pi * t)
+        return np.hypot(x, dy) <= (1.0 - 0.95 * t ** 3.2) * (0.4 + 0.6 * c * c)
     s = np.sqrt(np.clip(v * (1.0 - v), 0.0, None)) * 2.0  # 0 at both ends, 1 in the middle
     if shape == 0:
         w = s

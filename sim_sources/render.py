@@ -63,18 +63,37 @@ def egl_available() -> tuple[bool, str]:
 
 @dataclass(frozen=True)
 class Lighting:
-    """Sun direction (elevation/azimuth in degrees, world z up) and light levels."""
+    """Sun direction (elevation/azimuth in degrees, world z up), light levels and the sun's colour."""
 
     sun_elevation_deg: float = 45.0
     sun_azimuth_deg: float = 30.0
     sun_intensity: float = 1.0
     ambient: float = 0.45
+    #: linear RGB multiplier of the direct light (white: the light the presets were tuned under)
+    sun_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    @property
+    def sun_light(self) -> tuple[float, float, float]:
+        """Direct light per channel: intensity x colour."""
+        return tuple(float(self.sun_intensity * c) for c in self.sun_color)
 
     @property
     def sun_dir(self) -> np.ndarray:
         """Unit vector from the scene towards the sun."""
         el, az = math.radians(self.sun_elevation_deg), math.radians(self.sun_azimuth_deg)
         return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+@dataclass(frozen=True)
+class Sky:
+    """Sky gradient (linear RGB at the zenith and at the horizon) and clouds."""
+
+    zenith: tuple[float, float, float] = (0.33, 0.52, 0.85)
+    horizon: tuple[float, float, float] = (0.75, 0.84, 0.93)
+    #: cloud noise above this value starts to show (lower: more cloud), fully shown 0.3 above it
+    cloud_threshold: float = 0.55
+    #: how far a full cloud covers the sky colour (0: no clouds)
+    cloud_opacity: float = 0.5
 
 
 def projection(intr: Intrinsics, near: float, far: float) -> np.ndarray:
@@ -106,6 +125,12 @@ float vnoise(vec2 p) {
 _LEAF_GLSL = """
 bool leaf_inside(vec2 uv, uint shape) {   // mirrors sim_sources.mesh.leaf_mask
     float x = abs(2.0 * uv.x - 1.0); float v = uv.y;
+    if (shape == 6u) {
+        float dy = (v - 0.32) / 0.68;
+        float t = atan(x, dy) / 3.14159265358979;
+        float c = cos(2.5 * 3.14159265358979 * t);
+        return length(vec2(x, dy)) <= (1.0 - 0.95 * pow(t, 3.2)) * (0.4 + 0.6 * c * c);
+    }
     float s = sqrt(max(v * (1.0 - v), 0.0)) * 2.0;
     float w;
     if (shape == 0u) w = s;
@@ -123,9 +148,9 @@ _VS = """
 uniform mat4 view;      // world -> camera
 uniform mat4 proj;      // camera -> clip
 uniform mat4 light_vp;  // world -> light clip (shadow map, orthographic: w = 1)
-uniform vec3 sun_dir; uniform float sun_intensity; uniform vec3 cam_pos;
+uniform vec3 sun_dir; uniform vec3 sun_light; uniform vec3 cam_pos;
 in vec3 in_pos; in vec3 in_normal; in vec2 in_uv; in vec3 in_color; in uint in_label; in uint in_material;
-out vec2 v_uv; out vec3 v_color; out float v_sun; out float v_z; out vec3 v_light;
+out vec2 v_uv; out vec3 v_color; out vec3 v_sun; out float v_z; out vec3 v_light;
 flat out uint v_label; flat out uint v_material;
 void main() {
     vec4 pc = view * vec4(in_pos, 1.0);
@@ -133,7 +158,7 @@ void main() {
     vec3 n = in_normal;
     if (in_material >= 1u && dot(n, cam_pos - in_pos) < 0.0) n = -n;   // two-sided leaf blade
     // lighting per vertex (Gouraud): the rasteriser is CPU-bound on fragments
-    v_sun = sun_intensity * max(dot(n, sun_dir), 0.0);
+    v_sun = sun_light * max(dot(n, sun_dir), 0.0);
     v_uv = in_uv; v_color = in_color;
     v_label = in_label; v_material = in_material;
     v_light = (light_vp * vec4(in_pos, 1.0)).xyz * 0.5 + 0.5;
@@ -146,7 +171,7 @@ _FS = """
 uniform float ambient;
 uniform sampler2DShadow shadow_map; uniform float shadow_bias; uniform vec3 ground_color; uniform float bark_scale;
 uniform sampler2D ground_tex; uniform sampler2D bark_tex;
-in vec2 v_uv; in vec3 v_color; in float v_sun; in float v_z; in vec3 v_light;
+in vec2 v_uv; in vec3 v_color; in vec3 v_sun; in float v_z; in vec3 v_light;
 flat in uint v_label; flat in uint v_material;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out float f_z;
@@ -163,7 +188,7 @@ void main() {
         albedo *= texture(bark_tex, vec2(v_uv.x, v_uv.y * bark_scale)).r * 1.4;
     }
     float shade = 1.0;
-    if (v_sun > 0.0 && all(greaterThan(v_light.xy, vec2(0.0))) && all(lessThan(v_light.xy, vec2(1.0))))
+    if (max(v_sun.r, max(v_sun.g, v_sun.b)) > 0.0 && all(greaterThan(v_light.xy, vec2(0.0))) && all(lessThan(v_light.xy, vec2(1.0))))
         shade = texture(shadow_map, vec3(v_light.xy, v_light.z - shadow_bias));  // hardware 2x2 compare
     vec3 c = albedo * (ambient + v_sun * shade);
     f_color = vec4(pow(clamp(c, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
@@ -181,6 +206,7 @@ void main() { gl_Position = vec4(in_xy, 0.999999, 1.0); }  // just before the cl
 _SKY_FS = """
 #version 330
 uniform mat3 cam_rot; uniform vec4 intr; uniform vec3 sun_dir; uniform vec3 zenith; uniform vec3 horizon;
+uniform float cloud_threshold; uniform float cloud_opacity;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out float f_z;
 layout(location = 2) out uint f_label;
@@ -191,8 +217,8 @@ void main() {
     float el = max(ray.z, 0.0);
     vec3 c = mix(horizon, zenith, pow(el, 0.6));
     c += vec3(1.0, 0.95, 0.8) * 0.35 * pow(max(dot(ray, sun_dir), 0.0), 24.0);
-    float cloud = smoothstep(0.55, 0.85, vnoise(ray.xy / max(ray.z, 0.05) * 1.5));
-    c = mix(c, vec3(0.93), cloud * 0.5 * smoothstep(0.0, 0.15, ray.z));
+    float cloud = smoothstep(cloud_threshold, cloud_threshold + 0.3, vnoise(ray.xy / max(ray.z, 0.05) * 1.5));
+    c = mix(c, vec3(0.93), cloud * cloud_opacity * smoothstep(0.0, 0.15, ray.z));
     f_color = vec4(clamp(c, 0.0, 1.0), 1.0);
     f_z = 0.0;
     f_label = 1u;
@@ -388,7 +414,7 @@ class Renderer:
         self._scene = None
 
     def set_scene(self, tree: Mesh, lighting: Lighting = Lighting(), *, ground: Mesh | None = None, bark_scale: float = 4.0,
-                  ground_color=(0.25, 0.33, 0.12), sky=((0.33, 0.52, 0.85), (0.75, 0.84, 0.93)),
+                  ground_color=(0.25, 0.33, 0.12), sky: Sky | tuple = Sky(),
                   shadow_center=None, shadow_radius: float | None = None) -> None:
         """Upload the tree (and ground) and render the sun's shadow map once: tree and sun are static.
 
@@ -449,7 +475,7 @@ class Renderer:
         p["proj"].write(_gl(self.proj))
         p["light_vp"].write(_gl(self.light_vp))
         p["sun_dir"].value = tuple(float(x) for x in ldir)
-        p["sun_intensity"].value = float(lighting.sun_intensity)
+        p["sun_light"].value = lighting.sun_light
         p["ambient"].value = float(lighting.ambient)
         p["shadow_bias"].value = float(3.0 * texel_m / (f - n) * 2)
         p["ground_color"].value = tuple(float(x) for x in ground_color)
@@ -458,8 +484,12 @@ class Renderer:
         p["ground_tex"].value = 1
         p["bark_tex"].value = 2
         self.sky_prog["sun_dir"].value = tuple(float(x) for x in ldir)
-        self.sky_prog["zenith"].value = tuple(float(x) for x in sky[0])
-        self.sky_prog["horizon"].value = tuple(float(x) for x in sky[1])
+        if not isinstance(sky, Sky):
+            sky = Sky(zenith=tuple(sky[0]), horizon=tuple(sky[1]))
+        self.sky_prog["zenith"].value = tuple(float(x) for x in sky.zenith)
+        self.sky_prog["horizon"].value = tuple(float(x) for x in sky.horizon)
+        self.sky_prog["cloud_threshold"].value = float(sky.cloud_threshold)
+        self.sky_prog["cloud_opacity"].value = float(sky.cloud_opacity)
         i = self.intr
         self.sky_prog["intr"].value = (float(i.fx), float(i.fy), float(i.cx), float(i.cy))
 

@@ -2,7 +2,9 @@
 
 Everything random about an instance (tree shape, bark and leaf colour, sun elevation and
 azimuth, light levels, ground colour) comes from one seed, so a (species, instance, seed)
-triple always builds the same scene. No wind, flowers or fruit (as in the paper).
+triple always builds the same scene. A sampled tree (sim_sources.sampling) brings its own
+look instead (sun colour, sky and ground drawn with its parameters). No wind, flowers or
+fruit (as in the paper).
 """
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .mesh import Mesh, tree_mesh
-from .render import Lighting
+from .render import Lighting, Sky
 from .species import Species
 from .tree import Tree, generate
 
@@ -40,6 +42,7 @@ class SceneInstance:
     mesh: Mesh
     lighting: Lighting
     ground_color: tuple[float, float, float]
+    sky: Sky = Sky()
 
     def describe(self) -> dict:
         return {
@@ -53,12 +56,37 @@ class SceneInstance:
             "bark_color": [round(c, 4) for c in self.tree.bark_color],
             "leaf_color": [round(c, 4) for c in self.tree.leaf_color],
             "ground_color": [round(c, 4) for c in self.ground_color],
-            "sun": {k: round(v, 4) for k, v in asdict(self.lighting).items()},
+            "sun": _rounded(asdict(self.lighting)),
+            "sky": _rounded(asdict(self.sky)),
         }
 
 
-def build_scene(species: Species, instance: int, seed: int, sun: SunLimits = SunLimits()) -> SceneInstance:
+@dataclass(frozen=True)
+class SceneLook:
+    """What a scene shows around its tree: the light, the ground's tint and the sky."""
+
+    lighting: Lighting
+    ground_color: tuple[float, float, float]
+    sky: Sky = Sky()
+
+
+def _rounded(d: dict) -> dict:
+    return {k: [round(x, 4) for x in v] if isinstance(v, (tuple, list)) else round(v, 4) for k, v in d.items()}
+
+
+def build_scene(species: Species, instance: int, seed: int, sun: SunLimits = SunLimits(),
+                look: SceneLook | None = None) -> SceneInstance:
+    """The scene of one tree; ``look`` (a sampled tree's) replaces the drawn sun and ground."""
     s = instance_seed(seed, species.name, instance)
+    if look is None:
+        look = default_look(s, sun)
+    tree = generate(species, s)
+    return SceneInstance(species, instance, s, tree, tree_mesh(tree, species), look.lighting, look.ground_color,
+                         look.sky)
+
+
+def default_look(s: int, sun: SunLimits = SunLimits()) -> SceneLook:
+    """A preset tree's look: white sun in ``sun``'s ranges, the default sky, grass tinted +-20 %."""
     rng = np.random.default_rng(s ^ 0x5EED)
     lighting = Lighting(
         sun_elevation_deg=float(rng.uniform(*sun.elevation_deg)),
@@ -67,5 +95,4 @@ def build_scene(species: Species, instance: int, seed: int, sun: SunLimits = Sun
         ambient=float(rng.uniform(*sun.ambient)),
     )
     ground = tuple(float(c) for c in np.array([0.25, 0.33, 0.12]) * rng.uniform(0.8, 1.2, 3))
-    tree = generate(species, s)
-    return SceneInstance(species, instance, s, tree, tree_mesh(tree, species), lighting, ground)
+    return SceneLook(lighting, ground)

@@ -5,11 +5,14 @@ A species is a TOML (or JSON) file. Top-level keys are the tree-wide Weber & Pen
 (0 = trunk), e.g. ``down_angle = [0, 60, 45, 45]``; the ``[sim]`` table holds the simulator's
 own settings (target height, colours). See docs/sim.md for the list and meaning of every key.
 
-The six bundled presets live in sim_sources/species/; a user species is any file path.
+The bundled presets live in sim_sources/species/; a user species is any file path. A preset
+with ``held_out = true`` is a test species: ``all`` and the sampling pool
+(sim_sources.sampling) leave it out, so data made from them never contains it.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import tomllib
 from dataclasses import dataclass, field
@@ -17,7 +20,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-LEAF_SHAPES = ("elliptic", "ovate", "lanceolate", "lobed", "mitten", "deltoid")
+LEAF_SHAPES = ("elliptic", "ovate", "lanceolate", "lobed", "mitten", "deltoid", "palmate")
 
 PER_LEVEL = (
     "length", "length_v", "taper", "seg_splits", "split_angle", "split_angle_v", "curve_res",
@@ -90,6 +93,8 @@ class Species:
     sim: SimParams = field(default_factory=SimParams)
     description: str = ""
     source: str = ""
+    #: a test species: never in ``all`` nor in the sampling pool
+    held_out: bool = False
 
     def level(self, key: str, n: int):
         """Per-level parameter ``key`` at stem level ``n`` (the last entry repeats)."""
@@ -108,6 +113,10 @@ def _coerce(where: str, key: str, value: Any, tp: str) -> Any:
     if tp in ("int",):
         if isinstance(value, bool) or not isinstance(value, int):
             bad("an integer")
+        return value
+    if tp == "bool":
+        if not isinstance(value, bool):
+            bad("true or false")
         return value
     if tp == "float":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -198,8 +207,26 @@ def _bundled_dir():
 
 
 def available() -> list[str]:
-    """Names of the bundled species presets."""
+    """Names of the bundled species presets, held-out ones included."""
     return sorted(p.name[:-5] for p in _bundled_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def held_out() -> list[str]:
+    """Names of the bundled presets marked ``held_out``: test species, named explicitly to be used."""
+    return [n for n in available() if load(n).held_out]
+
+
+def training_presets() -> list[str]:
+    """What ``all`` means: the bundled presets less the held-out ones (also the default sampling pool)."""
+    out = set(held_out())
+    return [n for n in available() if n not in out]
+
+
+def species_dict(sp: Species) -> dict[str, Any]:
+    """A species as the plain table a species file holds (``species_from_dict`` reads it back unchanged)."""
+    d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(sp).items() if k != "sim"}
+    d["sim"] = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(sp.sim).items()}
+    return d
 
 
 def load_file(path: str | Path) -> Species:
@@ -224,15 +251,25 @@ def load(name_or_path: str) -> Species:
     if name_or_path not in names:
         raise SpeciesError(f"unknown species {name_or_path!r}; available: {', '.join(names)} "
                            f"(or give the path of a .toml/.json species file)")
-    res = _bundled_dir().joinpath(f"{name_or_path}.toml")
-    d = tomllib.loads(res.read_text())
-    d.setdefault("name", name_or_path)
-    return species_from_dict(d, f"sim_sources/species/{name_or_path}.toml")
+    return _bundled(name_or_path)
+
+
+@functools.lru_cache(maxsize=None)
+def _bundled(name: str) -> Species:
+    # the bundled files are part of the package (and Species is frozen): read each once
+    d = tomllib.loads(_bundled_dir().joinpath(f"{name}.toml").read_text())
+    d.setdefault("name", name)
+    return species_from_dict(d, f"sim_sources/species/{name}.toml")
 
 
 def resolve_list(spec: str) -> list[Species]:
-    """'all' or a comma-separated list of names/paths."""
-    items = available() if spec.strip() == "all" else [s.strip() for s in spec.split(",") if s.strip()]
+    """'all' (the training presets) or a comma-separated list of names/paths."""
+    items = names_of(spec)
     if not items:
         raise SpeciesError(f"--species: no species given; available: {', '.join(available())}")
     return [load(s) for s in items]
+
+
+def names_of(spec: str) -> list[str]:
+    """The names/paths a --species value lists; 'all' is the training presets (held-out ones are named)."""
+    return training_presets() if spec.strip() == "all" else [s.strip() for s in spec.split(",") if s.strip()]

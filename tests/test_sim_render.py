@@ -17,14 +17,15 @@ def renderer():
     r.release()
 
 
-@pytest.mark.parametrize("where", [(4.0, 0.3, 1.4), (2.0, 2.0, 2.2), (1.2, -1.0, 0.8)])
+@pytest.mark.parametrize("where, leaf_shape", [((4.0, 0.3, 1.4), "deltoid"), ((2.0, 2.0, 2.2), "deltoid"),
+                                               ((1.2, -1.0, 0.8), "palmate")])
 @pytest.mark.slow
-def test_depth_and_labels_match_an_independent_ray_cast(renderer, where):
+def test_depth_and_labels_match_an_independent_ray_cast(renderer, where, leaf_shape):
     from sim_sources.mesh import leaf_mask, tree_mesh
     from sim_sources.render import Lighting, ground_mesh, merge
     from sim_sources.tree import generate
 
-    sp = small_species()
+    sp = small_species(leaf_shape=leaf_shape)
     tree = generate(sp, 3)
     m = tree_mesh(tree, sp)
     ground = ground_mesh(half_size=12.0)
