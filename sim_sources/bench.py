@@ -20,17 +20,33 @@ from edge.bench import stats
 from .camera import Spiral, camera_intrinsics
 
 
+#: sampled trees timed for ``--species sampled`` (instances 0..N-1 of seed 0, the default pool)
+SAMPLED_TREES = 5
+
+
 def run_bench(species: str = "all", size=(512, 424), frames: int = 10, warmup: int = 2) -> dict:
-    """``frames`` frames per species, spread over the whole spiral (1-8 m), each species' own tree."""
+    """``frames`` frames per species, spread over the whole spiral (1-8 m), each species' own tree;
+    ``sampled`` stands for the first ``SAMPLED_TREES`` sampled trees."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from edge.recording import RecordingWriter
 
     from .dataset import write_frame
     from .render import Renderer
+    from .sampling import SAMPLED, Sampling, sample_tree
     from .scene import build_scene
-    from .species import available, load
+    from .species import load, names_of
 
-    names = available() if species == "all" else [s.strip() for s in species.split(",") if s.strip()]
+    names = []
+    for n in names_of(species):
+        names += [f"{SAMPLED}_{i:02d}" for i in range(SAMPLED_TREES)] if n == SAMPLED else [n]
+
+    def scene_of(name: str):
+        if name.startswith(f"{SAMPLED}_"):
+            i = int(name.rsplit("_", 1)[1])
+            drawn = sample_tree(Sampling(), 0, i)
+            return build_scene(drawn.species, i, 0, look=drawn.look)
+        return build_scene(load(name), 0, 0)
+
     intr = camera_intrinsics("kinect_v2", tuple(size))
     r = Renderer(intr)
     total, render_ms, write_ms, cpu_ms, build_s, tris, per_species = [], [], [], [], [], [], {}
@@ -38,8 +54,8 @@ def run_bench(species: str = "all", size=(512, 424), frames: int = 10, warmup: i
     with tempfile.TemporaryDirectory(prefix="arborseg-sim-bench-") as tmp:
         for name in names:
             t0 = time.perf_counter()
-            sc = build_scene(load(name), 0, 0)
-            r.set_scene(sc.mesh, sc.lighting, ground_color=sc.ground_color)
+            sc = scene_of(name)
+            r.set_scene(sc.mesh, sc.lighting, ground_color=sc.ground_color, sky=sc.sky)
             build_s.append(time.perf_counter() - t0)
             tris.append(sc.mesh.triangles)
             poses = Spiral(frames=720).poses(sc.tree.height)
@@ -92,7 +108,7 @@ class _Fixed:
 def add_arguments(p) -> None:
     from .cli import _size
 
-    p.add_argument("--species", default="all", help="'all' (default) or a comma-separated list")
+    p.add_argument("--species", default="all", help="'all' (default), a comma-separated list, or 'sampled'")
     p.add_argument("--size", type=_size, default=(512, 424), metavar="WxH")
     p.add_argument("--frames", type=int, default=10, help="frames per species")
 

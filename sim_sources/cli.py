@@ -25,7 +25,16 @@ def register(sub) -> None:
     g = s.add_parser("generate", help="render a dataset: one recording per tree (resumable, deterministic)",
                      description="Render trees along the paper's spiral into OUT/<species>_<instance>/ recordings. "
                                  "Finished frames and trees are skipped, so an interrupted run continues where it stopped.")
-    g.add_argument("--species", default="all", help="'all' or a comma-separated list of preset names or .toml/.json files")
+    g.add_argument("--species", default="all",
+                   help="'all' (the training presets; held-out ones are named explicitly), a comma-separated list of "
+                        "preset names or .toml/.json files, or 'sampled': every tree its own parameters, drawn "
+                        "around and between the presets of --pool")
+    g.add_argument("--pool", default=None, metavar="LIST",
+                   help="with --species sampled: the presets drawn from ('all' = the training presets, the default; "
+                        "a held-out preset is refused)")
+    g.add_argument("--vary", type=float, default=None, metavar="AMOUNT",
+                   help="with --species sampled: scale of every spread, 0..2 (0 = blends of the presets only, under "
+                        "a fixed look but for the sun azimuth; default 1)")
     g.add_argument("--instances", default=None, metavar="N|A-B|LIST",
                    help="instances per species: N (ids 0..N-1), a range A-B or a list 0,3,4. "
                         f"Default: the paper's {PAPER_TREES} trees spread over the species")
@@ -52,12 +61,13 @@ def register(sub) -> None:
 
     b = s.add_parser("bench", help="time render + write per frame (one worker process)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
-    b.add_argument("--species", default="all", help="species to time: 'all' (default) or a comma-separated list")
+    b.add_argument("--species", default="all",
+                   help="species to time: 'all' (default), a comma-separated list; 'sampled' = sampled trees 0-4")
     b.add_argument("--size", type=_size, default=(512, 424), metavar="WxH")
     b.add_argument("--frames", type=int, default=10, help="frames to time per species (spread over the spiral)")
     b.set_defaults(func=cmd_bench)
 
-    sp = s.add_parser("species", help="list the bundled species presets")
+    sp = s.add_parser("species", help="list the bundled species presets (held-out ones marked)")
     sp.set_defaults(func=cmd_species)
 
     sh = s.add_parser("sheet", help="render a contact sheet of species (RGB over labels) into a PNG")
@@ -97,11 +107,24 @@ def cmd_generate(args) -> int:
     from .camera import camera_intrinsics
     from .dataset import generate, plan_jobs, write_manifest
     from .render import RendererUnavailable, egl_available
-    from .species import SpeciesError, resolve_list
+    from .sampling import SAMPLED, Sampling
+    from .species import SpeciesError, names_of, resolve_list
 
+    specs = names_of(args.species)
+    sampling = None
     try:
-        species = resolve_list(args.species)
-        instances = parse_instances(args.instances, len(species))
+        if not specs:
+            resolve_list(args.species)  # names what is available
+        presets = [s for s in specs if s != SAMPLED]
+        if presets:
+            resolve_list(",".join(presets))
+        if SAMPLED in specs:
+            sampling = Sampling(pool=tuple(names_of(args.pool)) if args.pool else (),
+                                vary=1.0 if args.vary is None else args.vary)
+            sampling.presets()  # a held-out, unknown or bad pool preset fails here, before any render
+        elif args.pool is not None or args.vary is not None:
+            raise ValueError("--pool and --vary apply to --species sampled")
+        instances = parse_instances(args.instances, len(specs))
         intr = camera_intrinsics(args.camera, args.size)
     except (SpeciesError, ValueError) as exc:
         return _err(str(exc))
@@ -112,9 +135,6 @@ def cmd_generate(args) -> int:
     ok, why = egl_available()
     if not ok:
         return _err(why)
-    from .species import available
-
-    specs = available() if args.species.strip() == "all" else [a.strip() for a in args.species.split(",") if a.strip()]
     # the default instance list covers the paper's 40 trees: drop the extra ones of the last species
     from .camera import Spiral
 
@@ -125,12 +145,14 @@ def cmd_generate(args) -> int:
         return _err(str(exc))
     if not 0 <= args.png_level <= 9:
         return _err(f"--png-level: expected 0..9, got {args.png_level}")
-    jobs = plan_jobs(specs, instances, args.frames, intr.size, args.camera, args.out, args.seed, spiral)
+    jobs = plan_jobs(specs, instances, args.frames, intr.size, args.camera, args.out, args.seed, spiral, sampling)
     if args.instances is None:
         jobs = jobs[:PAPER_TREES] if len(jobs) > PAPER_TREES else jobs
     settings = {"species": specs, "instances": instances, "frames": args.frames, "size": list(intr.size),
                 "camera": args.camera, "seed": args.seed, "png_level": args.png_level,
                 "turns": args.turns, "sweeps": args.sweeps}
+    if sampling is not None:
+        settings["sampling"] = sampling.describe()
     if args.png_level != 1:
         import dataclasses
 
@@ -185,7 +207,8 @@ def cmd_species(args) -> int:
 
     for n in available():
         sp = load(n)
-        print(f"{n:20s} levels {sp.levels}  shape {sp.shape}  {sp.description}")
+        mark = "  [held out: not in 'all' nor in the sampling pool]" if sp.held_out else ""
+        print(f"{n:20s} levels {sp.levels}  shape {sp.shape}  {sp.description}{mark}")
     return 0
 
 

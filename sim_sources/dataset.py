@@ -4,8 +4,9 @@ Layout: ``OUT/<species>_<instance:02d>/`` is an edge recording (edge.recording).
 renders the frames its recording does not have yet, in order, so a killed run leaves each
 recording with a complete prefix of frames (the writer's index is append-only and crash-safe)
 and the rerun continues after it. Frame k of a tree depends only on (seed, species, instance,
-k, size, camera), never on timing or on which worker ran it, so the same seed gives identical
-files. Workers are separate processes (spawn start method) with one llvmpipe thread each.
+k, size, camera) (and, for sampled trees, the pool and spread), never on timing or on which
+worker ran it, so the same seed gives identical files. Workers are separate processes (spawn
+start method) with one llvmpipe thread each.
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ from edge.progress import Progress
 from edge.recording import RecordingReader, RecordingWriter
 
 from .camera import Spiral, camera_intrinsics, gravity_in_camera
+from .sampling import SAMPLED, Sampling
 
 #: frame period written into the timestamps (the Kinect v2 runs at 30 Hz)
 FRAME_NS = 33_333_333
@@ -48,6 +50,8 @@ class TreeJob:
     out: str
     spiral: Spiral = field(default_factory=Spiral)
     png_level: int = 1
+    #: set for a sampled tree (species == "sampled"): its parameters are drawn, not loaded
+    sampling: Sampling | None = None
 
     @property
     def name(self) -> str:
@@ -66,9 +70,12 @@ def frames_done(path: Path) -> int:
 
 
 def plan_jobs(species: list[str], instances: list[int], frames: int, size: tuple[int, int], camera: str,
-              out: str, seed: int, spiral: Spiral | None = None) -> list[TreeJob]:
+              out: str, seed: int, spiral: Spiral | None = None, sampling: Sampling | None = None) -> list[TreeJob]:
+    """One job per (species, instance); the species ``sampled`` gives sampled trees (``sampling``)."""
     sp = dataclasses.replace(spiral or Spiral(), frames=frames)
-    return [TreeJob(s, i, seed, frames, size, camera, out, sp) for s in species for i in instances]
+    return [TreeJob(s, i, seed, frames, size, camera, out, sp,
+                    sampling=(sampling or Sampling()) if s == SAMPLED else None)
+            for s in species for i in instances]
 
 
 class _TreeLock:
@@ -100,9 +107,6 @@ def _clean_partial(path: Path) -> None:
 
 def render_tree(job: TreeJob, renderer_for, progress=None, parent_pid: int | None = None) -> dict:
     """Render the frames of ``job`` its recording lacks; return a summary. ``renderer_for(intr)`` gives a Renderer."""
-    from .scene import build_scene
-    from .species import load
-
     path = job.path
     done = frames_done(path)
     if done >= job.frames:
@@ -111,29 +115,15 @@ def render_tree(job: TreeJob, renderer_for, progress=None, parent_pid: int | Non
     try:
         done = frames_done(path)
         _clean_partial(path)
-        sp = load(job.species)
-        scene = build_scene(sp, job.instance, job.seed)
+        scene, record = job_scene(job)
         intr = camera_intrinsics(job.camera, job.size)
         poses = job.spiral.poses(tree_height=scene.tree.height)
-        meta = {
-            "created_wall_ns": 0,  # fixed: the same seed must give the same bytes
-            "producer": {"name": "arborseg sim_sources", "version": _version()},
-            "species": sp.name,
-            "species_source": sp.source,
-            "instance": job.instance,
-            "seed": job.seed,
-            "scene": scene.describe(),
-            "sun": dataclasses.asdict(scene.lighting),
-            "camera": job.camera,
-            "trajectory": dataclasses.asdict(job.spiral),
-            "noise_defaults": {"model": "kinect_v2 (Fankhauser et al. 2015)", "applied": "on the fly (stored depth is clean)",
-                               **dataclasses.asdict(KinectNoiseConfig())},
-        }
+        meta = tree_meta(job, scene, record)
         writer = RecordingWriter(path, intr, source_id=f"sim:{job.name}", mode="append" if done else "new",
                                  png_level=job.png_level, extra_meta=meta,
                                  producer=meta["producer"])
         renderer = renderer_for(intr)
-        renderer.set_scene(scene.mesh, scene.lighting, ground_color=scene.ground_color)
+        renderer.set_scene(scene.mesh, scene.lighting, ground_color=scene.ground_color, sky=scene.sky)
         rendered = 0
         try:
             for k in range(done, job.frames):
@@ -148,6 +138,41 @@ def render_tree(job: TreeJob, renderer_for, progress=None, parent_pid: int | Non
         return {"tree": job.name, "rendered": rendered, "skipped": done}
     finally:
         lock.release()
+
+
+def job_scene(job: TreeJob):
+    """(scene, draw record or None) of a job: a preset's tree, or a sampled one with its draws."""
+    from .sampling import sample_tree
+    from .scene import build_scene
+    from .species import load
+
+    if job.sampling is not None:
+        drawn = sample_tree(job.sampling, job.seed, job.instance)
+        return build_scene(drawn.species, job.instance, job.seed, look=drawn.look), drawn.record
+    return build_scene(load(job.species), job.instance, job.seed), None
+
+
+def tree_meta(job: TreeJob, scene, record: dict | None = None) -> dict:
+    """A tree recording's meta.json additions; a sampled tree's ``sampling`` holds every draw and its
+    parameter set."""
+    meta = {
+        "created_wall_ns": 0,  # fixed: the same seed must give the same bytes
+        "producer": {"name": "arborseg sim_sources", "version": _version()},
+        "species": scene.species.name,
+        "species_source": scene.species.source,
+        "instance": job.instance,
+        "seed": job.seed,
+        "scene": scene.describe(),
+        "sun": dataclasses.asdict(scene.lighting),
+        "sky": dataclasses.asdict(scene.sky),
+        "camera": job.camera,
+        "trajectory": dataclasses.asdict(job.spiral),
+        "noise_defaults": {"model": "kinect_v2 (Fankhauser et al. 2015)", "applied": "on the fly (stored depth is clean)",
+                           **dataclasses.asdict(KinectNoiseConfig())},
+    }
+    if record is not None:
+        meta["sampling"] = record
+    return meta
 
 
 def write_frame(writer: RecordingWriter, renderer, intr: Intrinsics, pose: np.ndarray, k: int, name: str) -> dict:
@@ -250,9 +275,17 @@ def _drain(q, bar) -> None:
 def write_manifest(out: Path, jobs: list[TreeJob], args: dict) -> None:
     """OUT/dataset.json: what the directory holds and the command's settings (rewritten identically)."""
     out.mkdir(parents=True, exist_ok=True)
-    doc = {"format": "arborseg-sim-dataset", "version": 1, "settings": args,
-           "trees": [{"name": j.name, "species": Path(j.species).stem, "instance": j.instance, "frames": j.frames}
-                     for j in jobs]}
+    doc = {"format": "arborseg-sim-dataset", "version": 1, "settings": args, "trees": [_tree_entry(j) for j in jobs]}
     tmp = out / ".dataset.json.tmp"
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     os.replace(tmp, out / "dataset.json")
+
+
+def _tree_entry(j: TreeJob) -> dict:
+    e = {"name": j.name, "species": Path(j.species).stem, "instance": j.instance, "frames": j.frames}
+    if j.sampling is not None:
+        from .sampling import sample_tree
+
+        r = sample_tree(j.sampling, j.seed, j.instance).record
+        e["sampled"] = {"a": r["a"], "b": r["b"], "weight": r["weight"]}
+    return e

@@ -44,6 +44,23 @@ def test_same_seed_same_bytes_whatever_the_workers(egl, tmp_path):
 
 
 @pytest.mark.slow
+def test_sampled_trees_same_bytes_and_their_draws_in_meta(egl, tmp_path):
+    # a pool of two light presets keeps the tree builds short
+    gen = ["sim", "generate", "--species", "sampled", "--pool", "quaking_aspen,eastern_cottonwood", "--instances", "2",
+           "--frames", "2", "--size", "64x53", "--quiet"]
+    arborseg(*gen, "--out", tmp_path / "a", "--workers", "2", check=True, timeout=300)
+    arborseg(*gen, "--out", tmp_path / "b", "--workers", "1", check=True, timeout=300)
+    fa, fb = tree_files(tmp_path / "a"), tree_files(tmp_path / "b")
+    assert fa.keys() == fb.keys() and len([k for k in fa if k.endswith(".png")]) == 2 * 2 * 3
+    assert all(fa[k] == fb[k] for k in fa), "two runs of the same sampled set differ"
+    meta = json.loads(fa["sampled_01/meta.json"])
+    assert meta["species"] == "sampled" and meta["instance"] == 1
+    assert meta["sampling"]["pool"] == ["eastern_cottonwood", "quaking_aspen"]
+    assert meta["sampling"]["species"]["levels"] in (3, 4) and meta["sun"]["sun_color"] == meta["sampling"]["look"]["sun_color"]
+    assert fa["sampled_00/rgb/000001.png"] != fa["sampled_01/rgb/000001.png"]
+
+
+@pytest.mark.slow
 def test_recording_carries_ground_truth_and_geometry(egl, tmp_path):
     import numpy as np
 

@@ -15,10 +15,11 @@ SIX = ["black_tupelo", "ca_black_oak", "eastern_cottonwood", "quaking_aspen", "s
 
 
 def test_six_bundled_species_load():
-    assert species_mod.available() == SIX
-    for n in SIX:
+    assert species_mod.available() == sorted(SIX + ["london_plane"])  # the seventh is the held-out test species
+    assert species_mod.training_presets() == SIX
+    for n in species_mod.available():
         sp = load(n)
-        assert sp.name == n and sp.levels in (3, 4)
+        assert sp.name == n and sp.levels in (3, 4) and sp.held_out == (n == "london_plane")
 
 
 def test_unknown_species_lists_the_available_ones():
@@ -133,7 +134,7 @@ def test_mesh_labels_and_leaf_mask():
     assert (tri_lab == tri_lab[:, :1]).all()
     # leaf outlines: inside along the midrib, outside at the quad corners, area < the quad's
     uu, vv = np.meshgrid(np.linspace(0, 1, 101), np.linspace(0, 1, 101))
-    for shape in range(6):
+    for shape in range(len(species_mod.LEAF_SHAPES)):
         inside = leaf_mask(uu, vv, shape)
         assert inside[50, 50] and not inside[0, 0] and not inside[100, 100]
         assert 0.2 < inside.mean() < 0.9
