@@ -130,6 +130,9 @@ def test_bench_pipeline_json():
     assert m["source_frames"] == m["chain_frames"] + m["drops"]
     # an independent listener received the hints, every one by ArduPilot's rules and fresh
     assert m["obstacle_distance_received"] > 0 and m["rule_violations"] == 0 and m["hint_age_max_ms"] <= 500
+    # the graph's CPU per chain frame and its share of the cores; the listeners' beside it
+    assert m["graph_cpu_ms_per_frame"] > 0 and 0 < m["graph_cpu_cores"] <= (os.cpu_count() or 2) * 1.05
+    assert m["listeners_cpu_cores"] > 0
     assert m["tree_accuracy"] > 0.8
     assert r["memory_camera"]["graph"].startswith("lighter") and r["memory_camera"]["frames_published"] > 0
     assert r["replay_recorder"]["frames"] == 40 and r["runner_overhead_threaded_median_ms"] >= 0

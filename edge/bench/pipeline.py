@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import resource
 import socket
 import subprocess
 import sys
@@ -222,8 +223,11 @@ def main_graph(seconds: float, overrides: list[str] | None = None, hog_core: int
         try:
             with hog:
                 runner = GraphRunner(instantiate(cfg), GraphOptions.from_config(cfg.graph, duration_s=seconds))
+                graph_cpu = _cpu_seconds(resource.RUSAGE_SELF)
                 summary = runner.run()
+                graph_cpu = _cpu_seconds(resource.RUSAGE_SELF) - graph_cpu
                 hog_ran = hog.running() if hog_core is not None else None
+            listeners_cpu = _cpu_seconds(resource.RUSAGE_CHILDREN)  # the hog, if any, is reaped by now
         finally:
             end_process(sub)
             try:
@@ -231,6 +235,7 @@ def main_graph(seconds: float, overrides: list[str] | None = None, hog_core: int
             except subprocess.TimeoutExpired:
                 mon.kill()
             reader.join(timeout=10)
+        listeners_cpu = _cpu_seconds(resource.RUSAGE_CHILDREN) - listeners_cpu
         index = Path(tmp) / "recording" / "frames.jsonl"
         recorded = index.read_bytes().count(b"\n") if index.exists() else 0
     rx = [e for e in (json.loads(x) for x in lines if x.strip().startswith("{")) if e.get("type") == "OBSTACLE_DISTANCE"]
@@ -260,7 +265,17 @@ def main_graph(seconds: float, overrides: list[str] | None = None, hog_core: int
         stage_cpu_p50_ms={n: s["cpu_p50_ms"] for n, s in summary["stages"].items() if s["cpu_p50_ms"] is not None},
         stage_p50_ms={n: s["p50_ms"] for n, s in summary["stages"].items()},
         edges=summary["edges"],
+        # every thread of the graph's process (network workers, zenoh's, the sinks') per frame through the
+        # chain: what the graph costs, whatever the host's speed did to its frame rate
+        graph_cpu_ms_per_frame=1000.0 * graph_cpu / summary["frames"] if summary["frames"] else None,
+        graph_cpu_cores=graph_cpu / el if el else None,
+        listeners_cpu_cores=listeners_cpu / el if el else None,
     )
+
+
+def _cpu_seconds(who: int) -> float:
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
 
 
 def _ground_station(port: int, seconds: float) -> subprocess.Popen:
