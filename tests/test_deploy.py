@@ -218,12 +218,11 @@ def profile_kinds(raw: dict) -> set[str]:
     return {raw.get(n, {}).get("kind", n) for n in names}
 
 
-def test_every_profile_whose_kinds_are_registered_validates(tmp_path):
+def test_every_shipped_profile_validates_with_its_declared_reads_and_writes(tmp_path):
     validated = []
     for path in PROFILES:
         raw = tomllib.loads(path.read_text())
-        if not profile_kinds(raw) <= set(KINDS):
-            continue  # a kind of another issue, not merged yet
+        assert profile_kinds(raw) <= set(KINDS), f"{path.name}: kinds {profile_kinds(raw) - set(KINDS)} not registered"
         # The profile names the deployed bundle (/opt/arborseg/models/default); validate it against
         # a real bundle of the shape the profile needs (RGB only, or RGB + the hha stage's encoding).
         overrides = []
@@ -236,8 +235,9 @@ def test_every_profile_whose_kinds_are_registered_validates(tmp_path):
                 overrides.append(f'{name}.bundle="{bundle}"')
         cfg = load_config(path, overrides)
         assert cfg.graph.source == raw["graph"]["source"]
+        # load_config checked the chain from the declarations: every field a stage reads is written before it
         validated.append(path.name)
-    assert "replay.toml" in validated
+    assert sorted(validated) == sorted(p.name for p in PROFILES) and len(validated) >= 3
 
 
 @pytest.mark.slow
