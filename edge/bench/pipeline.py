@@ -278,12 +278,22 @@ def _cpu_seconds(who: int) -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _ground_station(port: int, seconds: float) -> subprocess.Popen:
+def _ground_station(port: int, seconds: float, ready_s: float = 60.0) -> subprocess.Popen:
     """`arborseg subscribe` in another process, standing in for a machine on the other end of the
-    radio link: at the lowest priority it takes spare CPU, not the graph's."""
-    return subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect", f"tcp/127.0.0.1:{port}",
-                             "--duration", str(seconds), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            preexec_fn=lambda: os.nice(19))
+    radio link: at the lowest priority it takes spare CPU, not the graph's. Returns once it is
+    running (its first status line), so that the graph publishes to a subscriber from the start:
+    without one the zenoh sink encodes nothing and the graph would look cheaper than it is."""
+    import select
+
+    proc = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "subscribe", "--connect",
+                             f"tcp/127.0.0.1:{port}", "--duration", str(seconds + ready_s), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=lambda: os.nice(19))
+    ready, _, _ = select.select([proc.stderr], [], [], ready_s)
+    if not ready or proc.poll() is not None:
+        out, err = end_process(proc)
+        raise RuntimeError(f"ground station (arborseg subscribe) did not start within {ready_s:.0f} s: "
+                           f"{err.decode(errors='replace')[-500:]}")
+    return proc
 
 
 def host_tail(seconds: float) -> dict:
