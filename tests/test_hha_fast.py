@@ -2,7 +2,7 @@
 
 - float32 path (normalized, ha) vs the exact float64 path: uint8 outputs within 1 level on every
   pixel and identical on >= 99.9 %; angle in degrees within 0.1 on well-supported pixels (7x7 window
-  with 0 or >= 11 valid samples; pitfall 10 of the notes); heights within 0.01 cm.
+  with 0 or >= 11 valid samples, where the fit is well-conditioned); heights within 0.01 cm.
 - float32 subsampled gravity estimate: within 0.3 degrees of the exact estimate, within 1 of the truth.
 - gupta is untouched by the float32 path and its uint8 rounding is MATLAB's (half away from zero).
 """
