@@ -152,7 +152,8 @@ def test_fast_path_matches_straightforward_baseline():
     a = hha(depth, intr, encoding="gupta", gravity=g).astype(int)
     b = hha_gupta_baseline(depth, intr, gravity=g).astype(int)
     assert np.array_equal(a[..., :2], b[..., :2])
-    # angles agree wherever the 7x7 fit is well-posed (0 or >= 11 samples: with 1-10 the fit is ill-conditioned and any two implementations disagree)
+    # angles agree wherever the 7x7 fit is well-posed (0 or >= 11 samples; with 1-10 the fit is
+    # ill-conditioned and any two implementations disagree)
     cnt = cv2.boxFilter(np.isfinite(depth).astype(np.float32), -1, (7, 7), normalize=False,
                         borderType=cv2.BORDER_CONSTANT)
     well = (cnt == 0) | (cnt >= 11)
