@@ -247,15 +247,38 @@ def _lerp3(a, b, t: float) -> tuple[float, float, float]:
     return tuple(_r((1 - t) * x + t * y) for x, y in zip(a, b))
 
 
-def sample_tree(cfg: Sampling, seed: int, instance: int) -> SampledTree:
-    """The species, look and draw record of sampled tree ``instance`` of dataset ``seed``."""
-    pool = cfg.presets()
-    vary = float(cfg.vary)
-    draw_seed = instance_seed(seed, f"{SAMPLED}/parameters", instance)
-    st = _Streams(draw_seed)
-    rec: dict[str, Any] = {"pool": [p.name for p in pool], "vary": vary, "draw_seed": draw_seed}
+class _Draw:
+    """One tree's draw: its streams, spread scale, presets A and B, blend weight and record.
 
-    # presets and blend weight
+    The helpers below fill the record in the order a reader of meta.json meets it (presets, picks,
+    params, colours, budget, look)."""
+
+    def __init__(self, st: _Streams, vary: float, a: Species, b: Species, w: float, rec: dict) -> None:
+        self.st, self.vary, self.a, self.b, self.w, self.rec = st, vary, a, b, w, rec
+
+    def blend(self, a, b) -> float:
+        return (1 - self.w) * a + self.w * b
+
+    def blend_aligned(self, a, b):
+        """The blend of two role-aligned entries; an entry only one preset has comes from it alone."""
+        return a if b is None else b if a is None else self.blend(a, b)
+
+    def pick(self, key: str, va, vb, vocabulary=None, p_any: float = 0.0):
+        """A discrete value: A's with probability 1 - w, else B's; with ``vocabulary``, sometimes any."""
+        r = self.st.rng(f"pick/{key}")
+        u_from, u_any, k_any = r.random(), r.random(), int(r.integers(1 << 30))
+        if vocabulary is not None and u_any < p_any * min(self.vary, 1.0):
+            val, src = vocabulary[k_any % len(vocabulary)], "any"
+        elif u_from < 1.0 - self.w:
+            val, src = va, "a"
+        else:
+            val, src = vb, "b"
+        self.rec.setdefault("picks", {})[key] = {"a": va, "b": vb, "value": val, "from": src}
+        return val
+
+
+def _choose_presets(pool: list[Species], st: _Streams, vary: float, rec: dict) -> _Draw:
+    """Presets A and B (distinct where the pool allows) and the blend weight w."""
     g = st.rng("presets")
     ia = int(g.integers(len(pool)))
     ib = (ia + 1 + int(g.integers(len(pool) - 1))) % len(pool) if len(pool) > 1 else ia
@@ -263,136 +286,148 @@ def sample_tree(cfg: Sampling, seed: int, instance: int) -> SampledTree:
     w = 0.0 if around else _r(g.random())
     A, B = pool[ia], pool[ib]
     rec.update(a=A.name, b=B.name, weight=w, mode="around" if around else "between")
+    return _Draw(st, vary, A, B, w, rec)
 
-    def pick(key: str, va, vb, vocabulary=None, p_any: float = 0.0):
-        r = st.rng(f"pick/{key}")
-        u_from, u_any, k_any = r.random(), r.random(), int(r.integers(1 << 30))
-        if vocabulary is not None and u_any < p_any * min(vary, 1.0):
-            val, src = vocabulary[k_any % len(vocabulary)], "any"
-        elif u_from < 1.0 - w:
-            val, src = va, "a"
-        else:
-            val, src = vb, "b"
-        rec.setdefault("picks", {})[key] = {"a": va, "b": vb, "value": val, "from": src}
-        return val
 
-    levels = pick("levels", A.levels, B.levels)
-    shape = pick("shape", A.shape, B.shape, tuple(range(CROWN_SHAPES)), ANY_SHAPE)
-    leaf_shape = pick("leaf_shape", A.leaf_shape, B.leaf_shape, LEAF_SHAPES, ANY_LEAF_SHAPE)
+def _pick_discrete(dr: _Draw) -> dict[str, Any]:
+    """The species table's head: stem levels, crown and leaf shape, name and provenance."""
+    A, B, w = dr.a, dr.b, dr.w
+    levels = dr.pick("levels", A.levels, B.levels)
+    shape = dr.pick("shape", A.shape, B.shape, tuple(range(CROWN_SHAPES)), ANY_SHAPE)
+    leaf_shape = dr.pick("leaf_shape", A.leaf_shape, B.leaf_shape, LEAF_SHAPES, ANY_LEAF_SHAPE)
+    return {"name": SAMPLED, "levels": levels, "shape": shape, "leaf_shape": leaf_shape,
+            "description": f"sampled: {A.name} x {_r(1 - w)} + {B.name} x {w}",
+            "source": "sim_sources.sampling"}
 
-    params: dict[str, Any] = {}
-    rec["params"] = params
-    d: dict[str, Any] = {"name": SAMPLED, "levels": levels, "shape": shape, "leaf_shape": leaf_shape,
-                         "description": f"sampled: {A.name} x {_r(1 - w)} + {B.name} x {w}",
-                         "source": "sim_sources.sampling"}
 
-    def blend(a, b) -> float:
-        return (1 - w) * a + w * b
-
+def _blend_tree_params(dr: _Draw, d: dict, params: dict) -> None:
+    """Tree-wide numbers: ``scale``/``scale_v`` blended only, the rest blended and moved."""
+    A, B = dr.a, dr.b
     for key in ("scale", "scale_v"):
-        d[key] = _r(blend(getattr(A, key), getattr(B, key)))
+        d[key] = _r(dr.blend(getattr(A, key), getattr(B, key)))
     for key, spread in TREE_SPREADS.items():
         a, b = getattr(A, key), getattr(B, key)
-        x = blend(a, b)
-        d[key] = _move(x, spread, st.uniform(key), vary)
+        x = dr.blend(a, b)
+        d[key] = _move(x, spread, dr.st.uniform(key), dr.vary)
         params[key] = {"a": a, "b": b, "blend": _r(x), "value": d[key]}
 
-    def aligned(sp: Species, key: str, i: int, n_levels: int):
-        j = role_index(i, n_levels, sp.levels)
-        return None if j is None else sp.level(key, j)
 
+def _aligned(sp: Species, key: str, i: int, n_levels: int):
+    j = role_index(i, n_levels, sp.levels)
+    return None if j is None else sp.level(key, j)
+
+
+def _level_spread(key: str, i: int, levels: int, x: float) -> Spread:
+    """The spread of entry ``i``: twig and leaf forks kept small, ``down_angle_v`` keeping its sign."""
+    s = LEVEL_SPREADS[key]
+    if key == "seg_splits" and i >= levels - 1:
+        s = Spread(s.kind, s.amount, s.lo, TWIG_SEG_SPLITS_MAX)
+    if key == "down_angle_v":  # the sign picks the mode: jitter keeps it
+        s = Spread(s.kind, s.amount, *((s.lo, 0.0) if x < 0 else (0.0, s.hi)))
+    return s
+
+
+def _level_row(dr: _Draw, key: str, levels: int) -> tuple[list, dict[str, list]]:
+    """One per-level key's entries (trunk ... leaf orientation) and their record row."""
+    A, B, w = dr.a, dr.b, dr.w
+    us = dr.st.uniform(f"level/{key}", MAX_ENTRIES)
+    signs = dr.st.rng(f"level/{key}/sign").random(MAX_ENTRIES) if key == "rotate" else None
+    row: dict[str, list] = {"a": [], "b": [], "blend": [], "value": []}
+    out = []
+    for i in range(levels + 1):
+        a, b = _aligned(A, key, i, levels), _aligned(B, key, i, levels)
+        if key == "rotate":
+            # the magnitude blends; the sign (spiral vs alternating) is one preset's
+            ma, mb = (abs(a) if a is not None else None), (abs(b) if b is not None else None)
+            x = dr.blend_aligned(ma, mb)
+            neg_a, neg_b = (a is not None and a < 0), (b is not None and b < 0)
+            neg = neg_a if b is None else neg_b if a is None else (neg_a if signs[i] < 1 - w else neg_b)
+        else:
+            x = dr.blend_aligned(a, b)
+        if key == "branches" and i == 0:
+            v = 1
+        elif key == "curve_back" and x == 0:
+            v = 0.0
+        else:
+            v = _move(x, _level_spread(key, i, levels, x), float(us[i]), dr.vary)
+        if key == "rotate" and neg:
+            v = -v
+        for k, val in (("a", a), ("b", b), ("blend", _r(x)), ("value", v)):
+            row[k].append(val)
+        out.append(v)
+    return out, row
+
+
+def _match_levels(dr: _Draw, levels: int, d: dict, params: dict) -> None:
+    """Every per-level key, its entries matched by role across the two presets."""
     for key in PER_LEVEL:
-        spread = LEVEL_SPREADS[key]
-        us = st.uniform(f"level/{key}", MAX_ENTRIES)
-        signs = st.rng(f"level/{key}/sign").random(MAX_ENTRIES) if key == "rotate" else None
-        row: dict[str, list] = {"a": [], "b": [], "blend": [], "value": []}
-        out = []
-        for i in range(levels + 1):
-            a, b = aligned(A, key, i, levels), aligned(B, key, i, levels)
-            if key == "rotate":
-                # the magnitude blends; the sign (spiral vs alternating) is one preset's
-                ma, mb = (abs(a) if a is not None else None), (abs(b) if b is not None else None)
-                x = ma if mb is None else mb if ma is None else blend(ma, mb)
-                neg_a, neg_b = (a is not None and a < 0), (b is not None and b < 0)
-                neg = neg_a if b is None else neg_b if a is None else (neg_a if signs[i] < 1 - w else neg_b)
-            else:
-                x = a if b is None else b if a is None else blend(a, b)
-            s = spread
-            if key == "seg_splits" and i >= levels - 1:
-                s = Spread(s.kind, s.amount, s.lo, TWIG_SEG_SPLITS_MAX)
-            if key == "down_angle_v":  # the sign picks the mode: jitter keeps it
-                s = Spread(s.kind, s.amount, *((s.lo, 0.0) if x < 0 else (0.0, s.hi)))
-            if key == "branches" and i == 0:
-                v = 1
-            elif key == "curve_back" and x == 0:
-                v = 0.0
-            else:
-                v = _move(x, s, float(us[i]), vary)
-            if key == "rotate" and neg:
-                v = -v
-            for k, val in (("a", a), ("b", b), ("blend", _r(x)), ("value", v)):
-                row[k].append(val)
-            out.append(v)
-        d[key] = out
-        params[key] = row
+        d[key], params[key] = _level_row(dr, key, levels)
 
-    # [sim]: per-stem-level lists aligned like the Weber & Penn ones, scalars blended
-    sim: dict[str, Any] = {"color_jitter": 0.0}
 
-    def sim_row(key: str) -> list:
-        vals = []
-        for i in range(levels):
-            a, b = aligned_sim(A, key, i), aligned_sim(B, key, i)
-            x = a if b is None else b if a is None else blend(a, b)
-            vals.append((x, a, b))
-        return vals
-
-    def aligned_sim(sp: Species, key: str, i: int):
+def _sim_row(dr: _Draw, key: str, levels: int) -> list:
+    """(blend, a, b) of a per-stem-level [sim] list, entries matched by role like the W&P ones."""
+    def aligned_sim(sp: Species, i: int):
         j = role_index(i, levels, sp.levels)
         if j is None:
             return None
         seq = getattr(sp.sim, key)
         return seq[min(j, len(seq) - 1)]
 
+    vals = []
+    for i in range(levels):
+        a, b = aligned_sim(dr.a, i), aligned_sim(dr.b, i)
+        vals.append((dr.blend_aligned(a, b), a, b))
+    return vals
+
+
+def _sim_settings(dr: _Draw, levels: int, params: dict) -> dict[str, Any]:
+    """[sim]: per-stem-level lists aligned like the Weber & Penn ones, scalars blended (no colours)."""
+    A, B, st, vary = dr.a, dr.b, dr.st, dr.vary
+    sim: dict[str, Any] = {"color_jitter": 0.0}
     for key in ("sides", "max_segments"):
-        sim[key] = [max(3 if key == "sides" else 1, int(round(x))) for x, _, _ in sim_row(key)]
+        sim[key] = [max(3 if key == "sides" else 1, int(round(x))) for x, _, _ in _sim_row(dr, key, levels)]
     us = st.uniform("sim/radius_scale", MAX_ENTRIES)
-    rows = sim_row("radius_scale")
+    rows = _sim_row(dr, "radius_scale", levels)
     sim["radius_scale"] = [_move(x, SIM_SPREADS["radius_scale"], float(us[i]), vary) for i, (x, _, _) in enumerate(rows)]
     params["sim.radius_scale"] = {"a": [a for _, a, _ in rows], "b": [b for _, _, b in rows],
                                   "blend": [_r(x) for x, _, _ in rows], "value": sim["radius_scale"]}
     for key in ("leaf_factor", "leaf_count_factor"):
         a, b = getattr(A.sim, key), getattr(B.sim, key)
-        x = blend(a, b)
+        x = dr.blend(a, b)
         sim[key] = _move(x, SIM_SPREADS[key], st.uniform(f"sim/{key}"), vary)
         params[f"sim.{key}"] = {"a": a, "b": b, "blend": _r(x), "value": sim[key]}
-    sim["min_radius"] = _r(blend(A.sim.min_radius, B.sim.min_radius))
-    lo, hi = (blend(x, y) for x, y in zip(A.sim.height, B.sim.height))
+    sim["min_radius"] = _r(dr.blend(A.sim.min_radius, B.sim.min_radius))
+    lo, hi = (dr.blend(x, y) for x, y in zip(A.sim.height, B.sim.height))
     u = st.uniform("sim/height")
     hs = SIM_SPREADS["height"]
     shift = hs.amount * vary * u
     sim["height"] = [_r(min(max(lo + shift, hs.lo), hs.hi)), _r(min(max(hi + shift, hs.lo), hs.hi))]
     params["sim.height"] = {"a": list(A.sim.height), "b": list(B.sim.height), "blend": [_r(lo), _r(hi)],
                             "value": sim["height"]}
+    return sim
 
-    # colours: the presets' blend mixed towards a palette colour
+
+def _sample_colors(dr: _Draw) -> dict[str, Any]:
+    """Bark, leaf and ground colours: the presets' blend mixed towards a palette colour."""
+    A, B, w = dr.a, dr.b, dr.w
     colors: dict[str, Any] = {}
     for key, base in (("bark", _lerp3(A.sim.bark_color, B.sim.bark_color, w)),
                       ("leaf", _lerp3(A.sim.leaf_color, B.sim.leaf_color, w)),
                       ("ground", GROUND_COLOR)):
-        r = st.rng(f"color/{key}")
+        r = dr.st.rng(f"color/{key}")
         palette = _hsv_color(r, PALETTES[key])
-        m = _r(float(r.random()) * min(vary, 1.0))
+        m = _r(float(r.random()) * min(dr.vary, 1.0))
         colors[key] = {"preset": list(base), "palette": list(palette), "mix": m,
                        "value": list(_lerp3(base, palette, m))}
-    rec["colors"] = colors
-    sim["bark_color"] = colors["bark"]["value"]
-    sim["leaf_color"] = colors["leaf"]["value"]
-    d["sim"] = sim
+    return colors
 
-    # the stem and leaf budget, from the drawn counts against the presets'
+
+def _apply_stem_budget(dr: _Draw, d: dict, params: dict, instance: int) -> tuple[Species, dict]:
+    """The species, its branch counts and leaf count factor scaled down where the drawn tree would
+    grow more stems or leaves than ``BUDGET_SLACK`` x the larger of its presets; and the budget record."""
+    levels, sim = d["levels"], d["sim"]
     sp = species_from_dict(d, f"sampled tree {instance}")
-    (sa, la), (sb, lb) = stem_estimate(A), stem_estimate(B)
+    (sa, la), (sb, lb) = stem_estimate(dr.a), stem_estimate(dr.b)
     stems, leaves = stem_estimate(sp)
     cap_s, cap_l = BUDGET_SLACK * max(sa, sb), BUDGET_SLACK * max(la, lb)
     budget = {"stems": {"a": _r(sa), "b": _r(sb), "drawn": _r(stems), "cap": _r(cap_s), "scale": 1.0},
@@ -410,10 +445,30 @@ def sample_tree(cfg: Sampling, seed: int, instance: int) -> SampledTree:
         budget["leaves"]["scale"] = _r(f)
         params["sim.leaf_count_factor"]["value"] = sim["leaf_count_factor"]
         sp = species_from_dict(d, f"sampled tree {instance}")
-    rec["budget"] = budget
+    return sp, budget
 
-    look, look_rec = sample_look(st, vary, colors["ground"]["value"])
-    rec["look"] = look_rec
+
+def sample_tree(cfg: Sampling, seed: int, instance: int) -> SampledTree:
+    """The species, look and draw record of sampled tree ``instance`` of dataset ``seed``."""
+    pool = cfg.presets()
+    vary = float(cfg.vary)
+    draw_seed = instance_seed(seed, f"{SAMPLED}/parameters", instance)
+    st = _Streams(draw_seed)
+    rec: dict[str, Any] = {"pool": [p.name for p in pool], "vary": vary, "draw_seed": draw_seed}
+    dr = _choose_presets(pool, st, vary, rec)
+    d = _pick_discrete(dr)
+    params: dict[str, Any] = {}
+    rec["params"] = params
+    _blend_tree_params(dr, d, params)
+    _match_levels(dr, d["levels"], d, params)
+    sim = _sim_settings(dr, d["levels"], params)
+    colors = _sample_colors(dr)
+    rec["colors"] = colors
+    sim["bark_color"] = colors["bark"]["value"]
+    sim["leaf_color"] = colors["leaf"]["value"]
+    d["sim"] = sim
+    sp, rec["budget"] = _apply_stem_budget(dr, d, params, instance)
+    look, rec["look"] = sample_look(st, vary, colors["ground"]["value"])
     rec["species"] = species_dict(sp)
     return SampledTree(sp, look, rec)
 
