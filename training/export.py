@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -169,63 +170,86 @@ PRECISIONS = ("fp32", "int8")
 CALIBRATION_FRAMES = 32
 
 
-def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool = False,
-           int8: bool = False, bench_repeat: int = 0, parity_frames: int = 4, fp16_weights: bool = False,
-           precision: str = "fp32") -> dict:
-    """Write the bundle. precision int8: model.onnx is the static-INT8 network (about half the
-    size of float16 storage and ~2x faster on a CPU with VNNI); its agreement with torch and
-    with the float32 network is in model.json. ``int8`` instead adds model.int8.onnx beside
-    a float model, for comparison."""
+@dataclass
+class _Run:
+    """A trained run loaded for export: the network wrapped for the bundle's inputs, at its size."""
+
+    model: nn.Module
+    meta: dict
+    train_size: tuple
+    size: tuple
+    scale: float
+    net: nn.Module
+    names: list[str]
+
+
+def _check_precision(precision: str, fp16_weights: bool) -> None:
     if precision not in PRECISIONS:
         raise ValueError(f"--precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "int8" and fp16_weights:
         raise ValueError("--precision int8 stores int8 weights; --fp16-weights does not apply")
-    run_dir, out_dir = Path(run_dir), Path(out_dir)
+
+
+def _load_run(run_dir: Path, size, keep_scale: bool) -> _Run:
     model, meta = load_model(run_dir)
     train_size = tuple(meta["train_size"])
     size = tuple(size) if size else train_size
     scale = 1.0 if keep_scale else export_scale(train_size, size)
     net = wrap(model, meta, scale).eval()
-    names = list(meta["inputs"])
-    out_dir.mkdir(parents=True, exist_ok=True)
-    onnx_path = out_dir / "model.onnx"
+    return _Run(model, meta, train_size, size, scale, net, list(meta["inputs"]))
+
+
+def _write_fp32_onnx(run: _Run, onnx_path: Path, fp16_weights: bool) -> None:
+    """The float32 network as ONNX (its weights stored as float16 with ``fp16_weights``)."""
     with torch.no_grad():
-        torch.onnx.export(net, example_inputs(meta, size), str(onnx_path), input_names=names,
+        torch.onnx.export(run.net, example_inputs(run.meta, run.size), str(onnx_path), input_names=run.names,
                           output_names=["logits"], opset_version=OPSET, do_constant_folding=True, dynamo=False)
-    fp16_tensors = store_weights_fp16(onnx_path) if fp16_weights else 0
-    frames = real_inputs(meta, run_dir / "config.toml", size, max(parity_frames, 8 if int8 or precision == "int8" else 0))
-    inputs_list = [f[0] for f in frames[:parity_frames]] or [example_inputs(meta, size, s) for s in range(2)]
-    quant = None
-    if int8 or precision == "int8":
-        calib = real_inputs(meta, run_dir / "config.toml", size, CALIBRATION_FRAMES, which="train")
-        int8_path = out_dir / "model.int8.onnx"
-        quant = quantize(onnx_path, int8_path, calib, frames, names, bench_repeat)
-        if precision == "int8":
-            quant["parity_fp32_onnx"] = parity(net, ort_session(onnx_path), inputs_list, names)
-            int8_path.replace(onnx_path)
-            quant["file"] = onnx_path.name
-    sess = ort_session(onnx_path)
-    par = parity(net, sess, inputs_list, names)
-    w, h = size
+    if fp16_weights:
+        store_weights_fp16(onnx_path)
+
+
+def _quantize_bundle(run: _Run, run_dir: Path, onnx_path: Path, frames: list, inputs_list: list,
+                     precision: str, bench_repeat: int) -> dict:
+    """model.int8.onnx beside the float network; with precision int8 it replaces model.onnx, and
+    the float network's parity is recorded first."""
+    calib = real_inputs(run.meta, run_dir / "config.toml", run.size, CALIBRATION_FRAMES, which="train")
+    int8_path = onnx_path.with_name("model.int8.onnx")
+    quant = quantize(onnx_path, int8_path, calib, frames, run.names, bench_repeat)
+    if precision == "int8":
+        quant["parity_fp32_onnx"] = parity(run.net, ort_session(onnx_path), inputs_list, run.names)
+        int8_path.replace(onnx_path)
+        quant["file"] = onnx_path.name
+    return quant
+
+
+def _input_specs(run: _Run) -> list[dict]:
+    meta, (w, h) = run.meta, run.size
+    norm = meta["normalisation"]
     c = meta["depth_encoding"]["channels"]
-    bundle = {
+    rgb = {"name": "rgb", "shape": [1, 3, h, w], "dtype": "float32", "layout": "NCHW, RGB order",
+           "normalisation": {"scale": 1 / 255, "mean": norm["rgb_mean"], "std": norm["rgb_std"]}}
+    if run.names == ["rgb"]:
+        return [rgb]
+    return [rgb, {"name": "depth", "shape": [1, c, h, w], "dtype": "float32", "layout": "NCHW",
+                  "normalisation": {"scale": 1 / 255, "mean": [norm["depth_mean"]] * c,
+                                    "std": [norm["depth_std"]] * c}}]
+
+
+def _bundle_json(run: _Run, par: dict, onnx_path: Path, precision: str, fp16_weights: bool) -> dict:
+    """model.json's contents (docs/model-bundle.md), before speed, quantization and self-test."""
+    meta, (w, h) = run.meta, run.size
+    return {
         "format": BUNDLE_FORMAT,
         "version": BUNDLE_VERSION,
-        "architecture": {"arch": meta["spec"]["arch"], "spec": meta["spec"], "parameters": count_parameters(model),
+        "architecture": {"arch": meta["spec"]["arch"], "spec": meta["spec"], "parameters": count_parameters(run.model),
                          "schedule": meta["schedule"], "weighting": meta["weighting"],
-                         "internal_scale": scale},
+                         "internal_scale": run.scale},
         "classes": meta["classes"],
         "palette": meta["classes"]["palette"],
-        "inputs": [{"name": "rgb", "shape": [1, 3, h, w], "dtype": "float32", "layout": "NCHW, RGB order",
-                    "normalisation": {"scale": 1 / 255, "mean": meta["normalisation"]["rgb_mean"],
-                                      "std": meta["normalisation"]["rgb_std"]}}]
-        + ([] if names == ["rgb"] else [{
-            "name": "depth", "shape": [1, c, h, w], "dtype": "float32", "layout": "NCHW",
-            "normalisation": {"scale": 1 / 255, "mean": [meta["normalisation"]["depth_mean"]] * c,
-                              "std": [meta["normalisation"]["depth_std"]] * c}}]),
+        "inputs": _input_specs(run),
         "outputs": [{"name": "logits", "shape": [1, len(meta["classes"]["names"]), h, w], "dtype": "float32"}],
         "input_size": [w, h],
-        "train_size": list(train_size),
+        "train_size": list(run.train_size),
         "depth_encoding": meta["depth_encoding"],
         "noise": meta["noise"],
         "training_data": meta["training_data"],
@@ -239,21 +263,47 @@ def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool
                             else "float16 (cast to float32 at load)" if fp16_weights else "float32"),
         "model_bytes": onnx_path.stat().st_size,
     }
-    if bench_repeat:
-        feeds = {n: t.numpy() for n, t in zip(names, inputs_list[0])}
-        bundle["speed"] = {"onnxruntime_cpu_2_threads": bench(sess, feeds, bench_repeat)}
-    if quant is not None:
-        bundle["int8" if precision == "fp32" else "quantization"] = quant
+
+
+def _write_with_self_test(out_dir: Path, bundle: dict, inputs: tuple) -> None:
+    """model.json, then the self-test probe on one frame recorded in it."""
     write_model_json(out_dir, bundle)
     from .quantize import write_self_test
 
-    rgb, depth = probe_images_of(inputs_list[0], bundle)
+    rgb, depth = probe_images_of(inputs, bundle)
     try:
         bundle["self_test"] = write_self_test(out_dir, rgb, depth)
     except BundleError as exc:
         # a bundle the edge cannot run (a training-only depth encoding) has nothing to self-test
         bundle["self_test"] = {"skipped": str(exc)}
         write_model_json(out_dir, bundle)
+
+
+def export(run_dir: str | Path, out_dir: str | Path, size=None, keep_scale: bool = False,
+           int8: bool = False, bench_repeat: int = 0, parity_frames: int = 4, fp16_weights: bool = False,
+           precision: str = "fp32") -> dict:
+    """Write the bundle. precision int8: model.onnx is the static-INT8 network (about half the
+    size of float16 storage and ~2x faster on a CPU with VNNI); its agreement with torch and
+    with the float32 network is in model.json. ``int8`` instead adds model.int8.onnx beside
+    a float model, for comparison."""
+    _check_precision(precision, fp16_weights)
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    run = _load_run(run_dir, size, keep_scale)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    onnx_path = out_dir / "model.onnx"
+    _write_fp32_onnx(run, onnx_path, fp16_weights)
+    quantizing = int8 or precision == "int8"
+    frames = real_inputs(run.meta, run_dir / "config.toml", run.size, max(parity_frames, 8 if quantizing else 0))
+    inputs_list = [f[0] for f in frames[:parity_frames]] or [example_inputs(run.meta, run.size, s) for s in range(2)]
+    quant = _quantize_bundle(run, run_dir, onnx_path, frames, inputs_list, precision, bench_repeat) if quantizing else None
+    sess = ort_session(onnx_path)
+    bundle = _bundle_json(run, parity(run.net, sess, inputs_list, run.names), onnx_path, precision, fp16_weights)
+    if bench_repeat:
+        feeds = {n: t.numpy() for n, t in zip(run.names, inputs_list[0])}
+        bundle["speed"] = {"onnxruntime_cpu_2_threads": bench(sess, feeds, bench_repeat)}
+    if quant is not None:
+        bundle["int8" if precision == "fp32" else "quantization"] = quant
+    _write_with_self_test(out_dir, bundle, inputs_list[0])
     return bundle
 
 
