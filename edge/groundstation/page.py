@@ -185,7 +185,7 @@ async function load(s) {
     kinds.forEach((k, i) => { if (got[i] && got[i].seq === seq) f[k] = got[i]; });
     if (hold && frames[s.name]) return;  // held while these were on their way
     frames[s.name] = f;
-    if (s.name === selected) drawSelected();
+    if (s.name === selected) { drawSelected(); showHint(s); }
     if (side) drawTiles();
   } catch (e) { /* the station may be restarting: the next poll tries again */ }
   finally { if (loading[s.name] === seq) delete loading[s.name]; }
@@ -305,6 +305,10 @@ function renderDetail(s) {
     "<tr><td>" + k + "</td><td>" + (100 * v).toFixed(1) + "%</td><td><span class=bar style='width:" +
     Math.round(150 * v) + "px'></span></td></tr>");
   $("fractions").innerHTML = rowsF.join("");
+  showHint(s);
+}
+// the MAVLink picture of the frame the views show: redrawn with them, not only at the next poll
+function showHint(s) {
   const shown = frames[s.name] || {seq: s.view.seq, hint: s.hint, hint_note: s.hint_note};
   drawPolar(shown.hint);
   const polar = $("polar");
