@@ -323,7 +323,7 @@ def full_resolution_head_nodes(onnx_path: Path) -> list[str]:
     """Nodes that stay float32 in the INT8 graph: the fine head (module ``refine``), the logits'
     upsampling and the Add that joins them. At full resolution its tensors have 6-24 channels,
     where the QuantizeLinear / DequantizeLinear pairs cost more than int8 convs save (measured on
-    the session-5 model: 26.0 ms all INT8 vs 22.9 ms with these float32, one thread)."""
+    the full-size edge model: 26.0 ms all INT8 vs 22.9 ms with these float32, one thread)."""
     import onnx
 
     graph = onnx.load(str(onnx_path)).graph
