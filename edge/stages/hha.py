@@ -9,10 +9,11 @@ A frame without any valid depth gets an all-zero HHA and the flag ``hha_all_inva
 
 ``resolution`` picks the size HHA is computed at: the frame's, the model's input size
 (``model``, with ``bundle``: a quarter of the work at 512x424 -> 256x212, and what the
-network was trained on), a fraction of it (``model/2``: for a network that averages its depth
-input over blocks, as the shipped one does over 4x4), or ``WxH``. Depth is decimated (nearest, with exact intrinsics,
-edge.depth.resample) and the HHA image is replicated back to frame size, so frame.hha
-keeps the frame's shape and a nearest downsample to the model's size returns it exactly.
+network was trained on), a fraction of it (``model/2``: for a network that averages its
+depth input over blocks, as the shipped one does over 4x4), or ``WxH``. Depth is decimated
+(nearest, with exact intrinsics, edge.depth.resample) and the HHA image is replicated back to
+frame size, so frame.hha keeps the frame's shape and a nearest downsample to the working size
+returns it exactly.
 """
 from __future__ import annotations
 
