@@ -183,6 +183,14 @@ def class_table(num_classes: int):
 def prepare(frame, cfg: SampleConfig, encoder, noise, rng: np.random.Generator,
             aug: AugmentConfig | None = None) -> Sample:
     """Frame -> (noise) -> depth encoding at the frame's own resolution -> resize -> augment."""
+    enc = encode_depth(frame, cfg, encoder, noise, rng)
+    return finish(frame.rgb, frame.gt_labels, enc, cfg, rng, aug)
+
+
+def encode_depth(frame, cfg: SampleConfig, encoder, noise, rng: np.random.Generator) -> np.ndarray:
+    """The frame's depth encoding (after noise, when there is noise) at the sample size, uint8
+    HxWxC. Without noise it draws nothing from ``rng`` and depends on the frame alone, so it
+    can be cached (training.dataset.DepthCache)."""
     depth_m = frame.depth
     if noise is not None:
         depth_m = noise(depth_m, frame.intrinsics, rng)
@@ -190,19 +198,26 @@ def prepare(frame, cfg: SampleConfig, encoder, noise, rng: np.random.Generator,
            else np.zeros(depth_m.shape + (0,), np.uint8))
     if enc.ndim == 2:
         enc = enc[..., None]
-    labels = frame.gt_labels
-    if cfg.num_classes == 4:
-        labels = six_to_four(labels)
-    rgb = frame.rgb
-    h, w = labels.shape
+    h, w = enc.shape[:2]
     if (w, h) != (cfg.width, cfg.height):
-        area = cv2.INTER_AREA if cfg.width < w else cv2.INTER_LINEAR
-        rgb = cv2.resize(rgb, (cfg.width, cfg.height), interpolation=area)
         if enc.shape[2]:
             enc = cv2.resize(enc, (cfg.width, cfg.height), interpolation=cv2.INTER_NEAREST).reshape(
                 cfg.height, cfg.width, -1)
         else:
             enc = np.zeros((cfg.height, cfg.width, 0), np.uint8)
+    return enc
+
+
+def finish(rgb: np.ndarray, labels: np.ndarray, enc: np.ndarray, cfg: SampleConfig, rng: np.random.Generator,
+           aug: AugmentConfig | None = None) -> Sample:
+    """RGB and labels at the frame's resolution, ``enc`` at the sample size -> a sample:
+    classes merged (4-class runs), RGB and labels resized, then augmented."""
+    if cfg.num_classes == 4:
+        labels = six_to_four(labels)
+    h, w = labels.shape
+    if (w, h) != (cfg.width, cfg.height):
+        area = cv2.INTER_AREA if cfg.width < w else cv2.INTER_LINEAR
+        rgb = cv2.resize(rgb, (cfg.width, cfg.height), interpolation=area)
         labels = cv2.resize(labels, (cfg.width, cfg.height), interpolation=cv2.INTER_NEAREST)
     if aug is not None:
         if enc.shape[2] == 0:
