@@ -23,8 +23,22 @@ class RunSection:
     seed: int = 0
     #: auto = cuda when available, else cpu
     device: str = "auto"
-    #: torch intra-op threads (0 = torch's default)
+    #: torch intra-op threads (0 = torch's default, one per core)
     threads: int = 0
+    #: a checkpoint inside an epoch once this many minutes have passed since the last one
+    #: (0 = none), so a stopped session loses at most this much training; resuming continues
+    #: at the next batch and ends with the same weights as a run never stopped
+    checkpoint_minutes: float = 10.0
+    #: also one every this many batches (0 = none)
+    checkpoint_batches: int = 0
+    #: the layout of activations and weights: channels_last, contiguous (NCHW), or auto =
+    #: channels_last for edge_lite on the CPU (measured faster there), contiguous otherwise (the
+    #: SegNet family measured several times slower in channels_last). The same model either way;
+    #: its float rounding differs, so a run keeps one layout for bit-identical resumes.
+    memory_format: str = "auto"
+    #: torch.compile the training forward (compiles once per phase and process, then faster
+    #: steps where the backend pays; validation runs the plain model)
+    compile: bool = False
 
 
 @dataclass
@@ -39,6 +53,10 @@ class DataSection:
     noise: str = "none"
     #: noise applied to the evaluation depth (table3 trains and tests on noisy depth)
     eval_noise: str = "none"
+    #: a folder (outside the repository) for the clean depth encoding of each frame, computed
+    #: once and read back in later epochs and runs ("" = encode every time). Used only where no
+    #: noise is drawn per sample: with data.noise the training encodings are computed afresh.
+    cache: str = ""
 
 
 @dataclass
@@ -138,6 +156,14 @@ class TrainConfig:
             raise ValueError(f"model.init_from: {self.model.init_from} is not a file (a run's model.pt or a checkpoint)")
         if self.data.num_classes not in (4, 6):
             raise ValueError(f"data.num_classes: expected 6 or 4, got {self.data.num_classes}")
+        if self.run.checkpoint_minutes < 0 or self.run.checkpoint_batches < 0:
+            raise ValueError(f"run.checkpoint_minutes: expected >= 0 (0 = none), and checkpoint_batches >= 0; "
+                             f"got {self.run.checkpoint_minutes} and {self.run.checkpoint_batches}")
+        if self.run.memory_format not in ("auto", "channels_last", "contiguous"):
+            raise ValueError(f"run.memory_format: expected auto, channels_last or contiguous, "
+                             f"got {self.run.memory_format!r}")
+        if self.run.threads < 0:
+            raise ValueError(f"run.threads: expected >= 0 (0 = torch's default), got {self.run.threads}")
         if self.data.width < 8 or self.data.height < 8:
             raise ValueError(f"data.width: frames must be at least 8x8, got {self.data.width}x{self.data.height}")
         if self.depth_encoding and self.depth_encoding not in ENCODERS:

@@ -5,13 +5,19 @@ Run directory (OUT/NAME):
   class_weights.json    median-frequency weights and the pixel counts behind them
   metrics.json          one record per epoch and phase (loss, validation summary)
   confusion/PHASE-eNNN.json   validation confusion matrix per epoch
-  checkpoints/PHASE-last.pt   written every epoch; PHASE-final.pt once the phase is done
+  checkpoints/PHASE-last.pt   written every epoch, and inside an epoch every run.checkpoint_minutes
+                        (or run.checkpoint_batches) with the position in it; PHASE-final.pt once
+                        the phase is done
   model.pt              the final model with everything export needs
 
 Phases: sync = ["full"]; async = ["rgb", "depth", "fused"]. Resume skips finished phases
-and restarts a phase after its last completed epoch. Every random draw is seeded from
-(seed, phase, epoch[, index]), so a resumed run ends with the same weights as an
-uninterrupted one.
+and continues a phase where its last checkpoint stopped: after its last completed epoch,
+or at the next batch of the epoch it stopped in. Every random draw is seeded from
+(seed, phase, epoch[, index]) and the batch order of an epoch is a function of the same, so
+a resumed run ends with the same weights as an uninterrupted one.
+
+Throughput: each epoch's record in metrics.json has frames/s and the split of its time into
+waiting for data and computing (forward, backward, step), summed over the sessions it took.
 
 DDP: started by torchrun (WORLD_SIZE > 1), gloo on CPU and nccl on CUDA. Each rank sees its
 share of every epoch (DistributedSampler); rank 0 validates and writes.
@@ -35,7 +41,7 @@ from edge.progress import Progress
 from . import models
 from .config import TrainConfig, to_toml
 from .data import SampleConfig, class_table, index_frames, split, summarize_refs
-from .dataset import SegDataset
+from .dataset import DepthCache, SegDataset
 from .depth_encoding import depth_encoder, depth_noise, encoder_ranges
 from .metrics import Evaluator
 from .weights import PixelCounter, median_frequency_weights
@@ -86,6 +92,15 @@ def source_commit() -> str | None:
         return None
 
 
+def memory_format(cfg: TrainConfig, device: torch.device) -> torch.memory_format:
+    """run.memory_format as torch's; auto picks channels_last only where it was measured to pay:
+    edge_lite (EfficientNet-Lite0's depthwise blocks) on the CPU."""
+    name = cfg.run.memory_format
+    if name == "auto":
+        name = "channels_last" if cfg.model.arch == "edge_lite" and device.type == "cpu" else "contiguous"
+    return torch.channels_last if name == "channels_last" else torch.contiguous_format
+
+
 def spec_of(cfg: TrainConfig) -> models.ModelSpec:
     return models.ModelSpec(cfg.model.arch, cfg.data.num_classes, cfg.depth_channels, cfg.model.width_mult,
                             cfg.model.pretrained, cfg.model.depth_pool, cfg.model.fine_head,
@@ -128,6 +143,7 @@ class Trainer:
         self.dist = init_distributed("cuda" if cfg.run.device == "cuda" or (
             cfg.run.device == "auto" and torch.cuda.is_available()) else "cpu")
         self.device = pick_device(cfg.run.device, self.dist)
+        self.memory_format = memory_format(cfg, self.device)
         if cfg.run.threads:
             torch.set_num_threads(cfg.run.threads)
         self.spec = spec_of(cfg)
@@ -143,6 +159,13 @@ class Trainer:
             raise ValueError(f"split: no training frames left in {cfg.data.root} "
                              f"(train_species={cfg.split.train_species}, test_instances={cfg.split.test_instances})")
         self.sample_cfg = SampleConfig(cfg.data.width, cfg.data.height, cfg.data.num_classes)
+        # a cache keyed by the encoding's name: an encoder passed in as a callable has none
+        self.depth_cache = (DepthCache(cfg.data.cache, self.readers, enc_name, encoder_ranges(enc_name),
+                                       (cfg.data.width, cfg.data.height))
+                            if cfg.data.cache and enc_name and encoder is None else None)
+        if self.depth_cache is not None and self.noise is not None:
+            log.info("data.cache: data.noise = %s draws new noise per sample, so training encodes its depth "
+                     "afresh; validation reads the cache", cfg.data.noise)
         self.progress = progress and self.dist.main
         self.history: list[dict] = []
         self.ddp_checksums: dict[str, list[float]] = {}
@@ -183,21 +206,26 @@ class Trainer:
     def dataset(self, refs, train: bool) -> SegDataset:
         return SegDataset(refs, self.readers, self.sample_cfg, self.encoder,
                           self.noise if train else self.eval_noise, self.norm,
-                          self.cfg.augment if train else None, self.cfg.run.seed)
+                          self.cfg.augment if train else None, self.cfg.run.seed, self.depth_cache)
 
-    def loader(self, ds: SegDataset, phase: str, epoch: int):
-        from torch.utils.data import DataLoader, DistributedSampler
+    def loader(self, ds: SegDataset, phase: str, epoch: int, skip_batches: int = 0):
+        """The epoch's batches in their seeded order, the first ``skip_batches`` left out
+        (resuming inside an epoch) without loading them."""
+        from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 
         seed = self.cfg.run.seed * 1000 + PHASE_SEED[phase]
         ds.set_epoch(epoch)
+        bs = self.cfg.schedule.batch_size
+        kw = {"num_workers": self.cfg.schedule.num_workers, "pin_memory": self.device.type == "cuda"}
         if self.dist.world > 1:
             sampler = DistributedSampler(ds, self.dist.world, self.dist.rank, shuffle=True, seed=seed)
             sampler.set_epoch(epoch)
-            return DataLoader(ds, self.cfg.schedule.batch_size, sampler=sampler,
-                              num_workers=self.cfg.schedule.num_workers)
+            return DataLoader(ds, bs, sampler=SkipSampler(sampler, skip_batches * bs), **kw)
         g = torch.Generator().manual_seed(seed * 100_003 + epoch)
-        return DataLoader(ds, self.cfg.schedule.batch_size, shuffle=True, generator=g,
-                          num_workers=self.cfg.schedule.num_workers)
+        # the loader draws its worker seed from g, then the sampler its permutation: the same
+        # draws in the same order as DataLoader(shuffle=True, generator=g)
+        return DataLoader(ds, bs, sampler=SkipSampler(RandomSampler(ds, generator=g), skip_batches * bs),
+                          generator=g, **kw)
 
     # -- phases --------------------------------------------------------------------------
     def new_model(self, phase: str, done: dict):
@@ -268,38 +296,52 @@ class Trainer:
 
     def train_phase(self, phase: str, model, epochs: int, weights):
         model.to(self.device)
+        model.to(memory_format=self.memory_format)
         groups = param_groups(phase, model, self.cfg)
         s = self.cfg.schedule
         opt = torch.optim.SGD([{k: v for k, v in g.items()} for g in groups], lr=s.lr, momentum=s.momentum,
                               weight_decay=s.weight_decay)
         base_lr = [g["lr"] for g in opt.param_groups]
-        start = 0
+        start, position = 0, None
         last = self.ckpt(phase, "last")
         if last.exists():
             state = torch.load(last, map_location="cpu", weights_only=True)
             model.load_state_dict(state["model"])
             opt.load_state_dict(state["optimizer"])
             start = int(state["epoch"]) + 1
-            log.info("resuming phase %s after epoch %d", phase, start - 1)
+            position = state.get("position")
+            set_rng_state(state.get("rng"))
+            if position:
+                log.info("resuming phase %s in epoch %d after batch %d", phase, start, position["batches"])
+            else:
+                log.info("resuming phase %s after epoch %d", phase, start - 1)
         net = model
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             net = DDP(model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        if self.cfg.run.compile:
+            net = torch.compile(net)
         ds = self.dataset(self.train_refs, train=True)
         for epoch in range(start, epochs):
             # from the config, not the checkpoint: a resumed run may change the schedule
             drop = s.lr_drop_factor if s.lr_drop_epoch and epoch >= s.lr_drop_epoch else 1.0
             for g, lr in zip(opt.param_groups, base_lr):
                 g["lr"] = lr * drop
-            t0 = time.monotonic()
-            loss, steps, seen = self.train_epoch(net, opt, ds, phase, epoch, epochs, weights)
-            record = {"phase": phase, "epoch": epoch, "train_loss": loss, "steps": steps, "samples": seen,
+            pos = self.train_epoch(net, opt, ds, phase, epoch, epochs, weights, model,
+                                   position if position and position["epoch"] == epoch else None)
+            position = None
+            record = {"phase": phase, "epoch": epoch, "train_loss": pos["loss_sum"] / pos["steps"] if pos["steps"]
+                      else None, "steps": pos["steps"], "samples": pos["samples"],
                       "lr": {g.get("name", str(i)): g["lr"] for i, g in enumerate(opt.param_groups)},
-                      "seconds": round(time.monotonic() - t0, 3)}
+                      "seconds": round(pos["seconds"], 3), "throughput": throughput(pos, self.dist.world)}
             if self.dist.main:
+                t0 = time.monotonic()
                 record["val"] = self.validate(model, phase, epoch)
-                state = {"phase": phase, "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict()}
+                record["val_seconds"] = round(time.monotonic() - t0, 3)
+                self.log_epoch(record, epochs)
+                state = {"phase": phase, "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                         "rng": rng_state()}
                 _atomic_torch(last, state)
                 self.history = [h for h in self.history if (h["phase"], h["epoch"]) != (phase, epoch)] + [record]
                 self.write_metrics()
@@ -323,25 +365,36 @@ class Trainer:
         dist.all_gather(out, local)
         return [float(t.item()) for t in out]
 
-    def train_epoch(self, net, opt, ds, phase, epoch, epochs, weights):
+    def train_epoch(self, net, opt, ds, phase, epoch, epochs, weights, model=None, resume: dict | None = None):
+        """One epoch, or its rest from ``resume`` (a checkpoint's position); returns the
+        position at its end: batches, steps, loss sum, samples and the seconds it took."""
         net.train()
         if self.cfg.schedule.freeze_bn:
             for m in net.modules():
                 if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                     m.eval()
-        total, steps, seen = 0.0, 0, 0
-        dl = self.loader(ds, phase, epoch)
+        pos = self.start_position(epoch, resume)
+        total, steps, seen = pos["loss_sum"], pos["steps"], pos["samples"]
+        dl = self.loader(ds, phase, epoch, skip_batches=pos["batches"])
+        full = pos["batches"] + len(dl)
         limit = self.cfg.schedule.max_steps_per_epoch
-        n = min(len(dl), limit) if limit else len(dl)
+        n = min(len(dl), max(0, limit - steps)) if limit else len(dl)
         bar = Progress(n, label=f"{phase} {epoch + 1}/{epochs}", unit="batches", enabled=self.progress,
                        min_interval_s=1.0, leave=False)
+        clock = EpochClock(pos)
+        memory = self.memory_format
         for batch in dl:
             if limit and steps >= limit:
                 break
+            clock.batch_ready()
+            pos["batches"] += 1
             labels = batch["labels"].to(self.device)
             if not (labels != 255).any():
+                clock.step_done()
+                self.checkpoint_if_due(net if model is None else model, opt, phase, pos, clock, full, limit)
                 continue  # an all-void batch has no loss (0/0)
-            logits = net(batch["rgb"].to(self.device), batch["depth"].to(self.device))
+            logits = net(batch["rgb"].to(self.device, memory_format=memory),
+                         batch["depth"].to(self.device, memory_format=memory))
             loss = F.cross_entropy(logits, labels, weight=weights, ignore_index=255)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -351,14 +404,66 @@ class Trainer:
             seen += labels.shape[0]
             bar.set_postfix(loss=f"{total / steps:.3f}")
             bar.update(1)
+            clock.step_done()
+            pos.update(loss_sum=total, steps=steps, samples=seen)
+            self.checkpoint_if_due(net if model is None else model, opt, phase, pos, clock, full, limit)
         bar.close()
-        return (total / steps if steps else None), steps, seen
+        clock.store(pos)
+        return pos
+
+    def start_position(self, epoch: int, resume: dict | None) -> dict:
+        bs, world = self.cfg.schedule.batch_size, self.dist.world
+        if resume is None:
+            return {"epoch": epoch, "batches": 0, "steps": 0, "loss_sum": 0.0, "samples": 0, "seconds": 0.0,
+                    "data_s": 0.0, "compute_s": 0.0, "checkpoint_s": 0.0, "sessions": 1, "batch_size": bs,
+                    "world": world}
+        if (resume["batch_size"], resume["world"]) != (bs, world):
+            raise ValueError(f"resume: the checkpoint stopped inside epoch {epoch} with schedule.batch_size "
+                             f"{resume['batch_size']} on {resume['world']} process(es), this run has {bs} on {world}: "
+                             f"the rest of the epoch would be other batches. Resume with the same batch size and "
+                             f"process count (change them at an epoch's end)")
+        return dict(resume, sessions=int(resume["sessions"]) + 1)
+
+    def checkpoint_if_due(self, model, opt, phase: str, pos: dict, clock: EpochClock, full: int, limit: int) -> None:
+        """A checkpoint inside the epoch, holding the position after the batch just done, when
+        run.checkpoint_batches or run.checkpoint_minutes says so (not at the epoch's end, which
+        writes its own)."""
+        r = self.cfg.run
+        if not self.dist.main or pos["batches"] >= full or (limit and pos["steps"] >= limit):
+            return
+        by_batches = r.checkpoint_batches and pos["batches"] % r.checkpoint_batches == 0
+        by_time = r.checkpoint_minutes and clock.since_checkpoint() >= 60 * r.checkpoint_minutes
+        if not (by_batches or by_time):
+            return
+        clock.store(pos)
+        # under a DDP or torch.compile wrapper: the checkpoint holds the plain model's keys
+        while hasattr(model, "_orig_mod") or hasattr(model, "module"):
+            model = getattr(model, "_orig_mod", None) or model.module
+        _atomic_torch(self.ckpt(phase, "last"), {"phase": phase, "epoch": pos["epoch"] - 1, "model": model.state_dict(),
+                                                 "optimizer": opt.state_dict(), "position": dict(pos),
+                                                 "rng": rng_state()})
+        clock.checkpointed()
+        tp = throughput(pos, self.dist.world)
+        log.info("checkpoint: %s epoch %d, batch %d of %d (%.2f frames/s so far)", phase, pos["epoch"] + 1,
+                 pos["batches"], full, tp["frames_per_s"] or 0.0)
+
+    def log_epoch(self, record: dict, epochs: int) -> None:
+        tp, val = record["throughput"], record.get("val") or {}
+        loss = record["train_loss"]
+        log.info("%s epoch %d/%d: %d frames in %.0f s, %.2f frames/s (data %.0f%% of the time), loss %s, "
+                 "validation total %s in %.0f s", record["phase"], record["epoch"] + 1, epochs, record["samples"],
+                 record["seconds"], tp["frames_per_s"] or 0.0, 100 * (tp["data_share"] or 0.0),
+                 "-" if loss is None else f"{loss:.4f}",
+                 "-" if val.get("total_accuracy_tree") is None else f"{val['total_accuracy_tree']:.3f}",
+                 record.get("val_seconds", 0.0))
 
     # -- validation ------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, model, batch) -> np.ndarray:
         model.eval()
-        logits = model(batch["rgb"].to(self.device), batch["depth"].to(self.device))
+        memory = self.memory_format
+        logits = model(batch["rgb"].to(self.device, memory_format=memory),
+                       batch["depth"].to(self.device, memory_format=memory))
         return logits.argmax(1).cpu().numpy().astype(np.uint8)
 
     def validate(self, model, phase: str, epoch: int, save: bool = True, refs=None) -> dict | None:
@@ -411,6 +516,81 @@ def _brief(rep: dict | None) -> dict | None:
     if rep is None:
         return None
     return {k: rep[k] for k in ("recall", "iou", "miou", "total_accuracy_tree", "pixel_accuracy", "images")}
+
+
+class SkipSampler:
+    """The indices of ``sampler`` after its first ``skip``: the rest of an epoch's order."""
+
+    def __init__(self, sampler, skip: int) -> None:
+        self.sampler, self.skip = sampler, skip
+
+    def __iter__(self):
+        import itertools
+
+        return itertools.islice(iter(self.sampler), self.skip, None)
+
+    def __len__(self) -> int:
+        return max(0, len(self.sampler) - self.skip)
+
+
+class EpochClock:
+    """The seconds of an epoch's loop, split into waiting for a batch (loading, decoding,
+    encoding, augmenting), computing (forward, backward, step) and writing checkpoints;
+    continued from a resumed position's totals."""
+
+    def __init__(self, pos: dict) -> None:
+        self.data_s, self.compute_s, self.checkpoint_s = pos["data_s"], pos["compute_s"], pos["checkpoint_s"]
+        self.seconds = pos["seconds"]
+        self.start = self.mark = self.saved = time.monotonic()
+
+    def batch_ready(self) -> None:
+        now = time.monotonic()
+        self.data_s += now - self.mark
+        self.mark = now
+
+    def step_done(self) -> None:
+        now = time.monotonic()
+        self.compute_s += now - self.mark
+        self.mark = now
+
+    def checkpointed(self) -> None:
+        now = time.monotonic()
+        self.checkpoint_s += now - self.mark
+        self.mark = self.saved = now
+
+    def since_checkpoint(self) -> float:
+        return time.monotonic() - self.saved
+
+    def store(self, pos: dict) -> None:
+        pos.update(data_s=self.data_s, compute_s=self.compute_s, checkpoint_s=self.checkpoint_s,
+                   seconds=self.seconds + time.monotonic() - self.start)
+
+
+def throughput(pos: dict, world: int = 1) -> dict:
+    """Training frames/s of an epoch (all processes together) and where its time went."""
+    busy = pos["data_s"] + pos["compute_s"]
+    return {"frames_per_s": round(pos["samples"] * world / busy, 3) if busy > 0 else None,
+            "data_s": round(pos["data_s"], 3), "compute_s": round(pos["compute_s"], 3),
+            "data_share": round(pos["data_s"] / busy, 3) if busy > 0 else None,
+            "checkpoint_s": round(pos["checkpoint_s"], 3), "sessions": pos["sessions"]}
+
+
+def rng_state() -> dict:
+    """torch's global generators: nothing in training draws from them today, but a model with
+    dropout would, and a resumed run must continue their streams."""
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict | None) -> None:
+    if not state:
+        return
+    torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda")
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
 
 
 def _atomic_json(path: Path, obj) -> None:
