@@ -28,8 +28,11 @@ def test_reports_each_kind_with_sizes_and_ratios():
         assert k["frames"] == 3
         assert k["bytes_mean"]["shipped"] > 0 and k["bytes_mean"]["libpng_defaults"] > 0
         assert k["size_ratio"] == k["bytes_mean"]["shipped"] / k["bytes_mean"]["libpng_defaults"]
-    # the run-length strategy with the "up" filter: label maps well below libpng's default output
-    assert r["kinds"]["labels"]["size_ratio"] < 0.9
+    # the "up" filter with libdeflate: label maps below libpng's default output, at a third of its time
+    assert r["kinds"]["labels"]["size_ratio"] < 0.95
+    for kind, k in r["kinds"].items():
+        assert k["time_ratio_one_filter_rle"] == (k["cpu_median_ms"]["shipped"]
+                                                  / k["cpu_median_ms"]["libpng_one_filter_rle"])
     assert r["median_ms"] == sum(k["cpu_median_ms"]["shipped"] for k in r["kinds"].values())
 
 

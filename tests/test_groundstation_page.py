@@ -80,8 +80,8 @@ overlay_hz = 10
             time.sleep(0.2)
         assert state and state["overlay_seq"] is not None, "no overlay reached the station within 20 s"
         # A cold headless Chromium on a busy 2-core box can spend its virtual-time budget starting up;
-        # give the first visit up to three tries to see the page draw.
-        for attempt in range(3):
+        # give the first visit up to five tries to see the page draw.
+        for attempt in range(5):
             first = dump_dom(url, tmp_path / f"profile1-{attempt}")
             if int(body_attrs(first).get("frames-shown", "0")) >= 2:
                 break

@@ -426,3 +426,30 @@ def test_the_stage_flags_an_unsupported_estimate_and_keeps_the_last_good_gravity
     f = s.process(make_frame(intr, wall, seq=1))
     assert "hha_gravity_unsupported" in f.flags and counts.c["hha_gravity_unsupported"] == 1
     assert np.allclose(s.last_gravity, good)
+
+
+@pytest.mark.parametrize("encoding", ["normalized", "gupta"])
+def test_stage_pays_its_first_calls_at_open_not_on_the_first_frame(encoding):
+    """After open() the first frame imports nothing (an import there, such as numba's half second,
+    lands on a live stream's first frames); the float32 encoding (the shipped model's) never
+    imports numba."""
+    code = f"""
+import math, sys
+from edge.config import build_dataclass
+from edge.frame import Frame, Intrinsics
+from edge.stage import StageContext
+from edge.stages.hha import HhaConfig, HhaStage
+from edge.synthetic import camera_pose, render
+intr = Intrinsics(100.0, 100.0, 79.5, 59.5, 160, 120)
+rgb, depth, _ = render(intr, camera_pose(4.0, 0.7, 1.6, pitch=math.radians(15)))
+frame = Frame.create(seq=0, source_id="t", intrinsics=intr, rgb=rgb, depth=depth.astype("float32"))
+s = HhaStage(build_dataclass("hha", HhaConfig, {{"encoding": "{encoding}"}}))
+s.open(StageContext("hha"))
+before = set(sys.modules)
+out = s.process(frame)
+print(out.hha.any(), sorted(set(sys.modules) - before), "numba" in sys.modules)
+"""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.split()[:2] == ["True", "[]"], p.stdout
+    assert p.stdout.split()[2] == ("True" if encoding == "gupta" else "False")

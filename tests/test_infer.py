@@ -266,3 +266,23 @@ def test_hha_stage_reads_encoding_and_ranges_from_the_bundle(tmp_path, frame_fac
     want = hha(f.depth, f.intrinsics, encoding="ha", gravity=f.gravity, camera_height=f.camera_height,
                ranges=HhaRanges(depth_max=9.0))
     assert out.hha.shape == (48, 64, 2) and np.array_equal(out.hha, want)
+
+
+def test_optimization_setting_runs_the_graph_as_written_and_bad_values_are_config_errors(tmp_path, frame_factory):
+    import onnxruntime as ort
+
+    make_bundle(tmp_path / "m", depth_channels=0)
+    levels = {}
+    labels = {}
+    frame = frame_factory(0)
+    for name in ("all", "disabled"):
+        st, _ = open_stage(tmp_path / "m", optimization=name)
+        levels[name] = st.session.get_session_options().graph_optimization_level
+        labels[name] = st.process(frame).labels
+    assert levels == {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+                      "disabled": ort.GraphOptimizationLevel.ORT_DISABLE_ALL}
+    assert np.array_equal(labels["all"], labels["disabled"])  # a float32 graph: the same labels either way
+    text = (f'[graph]\nsource = "scene"\nstages = ["infer"]\nsinks = ["null"]\n[infer]\nbundle = "{tmp_path / "m"}"\n'
+            'optimization = "fastest"\n')
+    with pytest.raises(ConfigError, match=r"infer\.optimization: expected one of all, basic, disabled, got 'fastest'"):
+        load_config(text=text)

@@ -51,3 +51,38 @@ def test_the_main_graph_beside_a_cpu_hog_drops_frames_and_keeps_hints_fresh():
     assert m["recorded_on_disk"] == m["recorder_frames"] == m["chain_frames"]
     # the shipped model scores 0.847 on data/demo through this graph; dropping frames must not cost accuracy
     assert m["tree_accuracy"] > 0.83
+
+
+def test_the_first_frame_through_the_shipped_graph_imports_nothing(tmp_path):
+    """Every stage pays its imports and first calls in open(): an import on the first frame (numba's
+    half second, numpy's generators) lands on a live stream's first hints, which the autopilot
+    would get hundreds of milliseconds old."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    code = f"""
+import sys
+from edge.config import load_config, instantiate
+from edge.stage import StageContext
+cfg = load_config(None, ['zenoh.listen=["tcp/127.0.0.1:{_free_port()}"]',
+                         'mavlink.url="udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"',
+                         'recorder.out="{tmp_path / "rec"}"', 'overlay.out="{tmp_path / "ov"}"'])
+g = instantiate(cfg)
+every = [g.source] + list(g.stages) + list(g.sinks)
+for name, obj in reversed(every):
+    obj.open(StageContext(name=name))
+before = set(sys.modules)
+frame = g.source[1].read()
+for name, stage in g.stages:
+    frame = stage.process(frame)
+for name, sink in g.sinks:
+    sink.consume(frame)
+for name, obj in every:
+    obj.close()
+print(frame.labels is not None, sorted(set(sys.modules) - before))
+"""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.split() == ["True", "[]"], p.stdout

@@ -279,3 +279,49 @@ def test_message_builders_encode_what_the_autopilot_decodes():
         messages.tunnel(1, 2, 42, bytes(129))
     with pytest.raises(ValueError, match="at most 10 bytes"):
         messages.named_value_float(0, b"much_too_long", 1.0)
+
+
+def _simulate_schedule(frame_hz: float, rate_hz: float, seconds: float, start: float):
+    """The sender's rule (edge.stages.mavlink_sink._send_due) on a virtual clock: it wakes at each
+    frame's arrival and at the time RateSchedule.next_send names for the frame it holds, and sends
+    that frame when it may. Returns (send time, arrival time of the frame sent) pairs."""
+    from edge.stages.mavlink_sink import RateSchedule
+
+    kind = "OBSTACLE_DISTANCE"
+    schedule = RateSchedule({kind: 1.0 / rate_hz}, start)
+    arrivals = [start + 0.0037 + k / frame_hz for k in range(int(seconds * frame_hz))]
+    sends, held, i = [], None, 0
+    while i < len(arrivals):
+        wake = schedule.next_send(kind, held[1]) if held and schedule.used[kind] != held else None
+        if wake is not None and wake < arrivals[i]:
+            now = wake
+        else:
+            now, held = arrivals[i], (i, arrivals[i])
+            i += 1
+        if schedule.used[kind] != held and now >= schedule.next_send(kind, held[1]):
+            schedule.claim(kind, held, now)
+            sends.append((now, held[1]))
+    return sends
+
+
+@pytest.mark.parametrize("start", [0.0, 0.011, 0.029, 0.05])
+def test_hints_at_half_the_frame_rate_go_out_as_their_frame_arrives(start):
+    sends = _simulate_schedule(30.0, 15.0, 10.0, start)
+    assert 149 <= len(sends) <= 151  # the fixed rate, whatever the phase of the first slot
+    waits = [t - arrived for t, arrived in sends]
+    assert max(waits[2:]) < 1e-9  # after the first slot, each goes out the moment its frame arrives
+
+
+def test_hint_rate_is_exact_and_never_bursts_with_fast_frames():
+    sends = _simulate_schedule(100.0, 15.0, 10.0, 0.0)
+    assert 149 <= len(sends) <= 151
+    gaps = np.diff([t for t, _ in sends])
+    # two sends are at least half a period apart, less the lateness of a frame after its slot
+    assert gaps.min() >= 0.5 / 15.0 - 1 / 100.0
+    assert np.median(gaps) == pytest.approx(1 / 15.0, abs=0.011)
+
+
+def test_hints_slower_frames_than_the_rate_each_go_out_once():
+    sends = _simulate_schedule(10.0, 15.0, 10.0, 0.0)
+    assert len(sends) == 100
+    assert all(t == arrived for t, arrived in sends)

@@ -42,23 +42,43 @@ def test_round_trip_is_bit_exact(tmp_path, frame_factory):
             assert (tmp_path / "r" / sub / name).read_bytes() == (tmp_path / "r2" / sub / name).read_bytes()
 
 
-def test_png_encoding_uses_run_length_matching(frame_factory):
+def test_png_encoding_uses_one_row_filter_per_kind_and_beats_libpngs_defaults(frame_factory):
     from edge.recording.codec import decode_png, encode_png
 
     labels = frame_factory(0).gt_labels
     ours = encode_png(labels, 1)
     assert np.array_equal(decode_png(ours, "labels", kind="label8"), labels)
     ok, default = cv2.imencode(".png", labels, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    # the same image, same level, default zlib strategy: Z_RLE must give a different, smaller stream
+    # the same image at the same level: libdeflate's stream is another one, and smaller
     assert ok and ours != default.tobytes() and len(ours) < len(default)
     depth = depth_to_png16(frame_factory(0).depth, 1000.0)
     assert np.array_equal(decode_png(encode_png(depth, 1), "depth", kind="depth16"), depth)
-    # row filters, read from the decompressed IDAT: labels use "up" (2) on every row, depth
-    # Paeth (4); libpng's default search mixes types row by row
+    # row filters, read from the decompressed IDAT: labels and depth use "up" (2) on every row;
+    # libpng's default search mixes types row by row
     assert set(png_row_filters(ours, labels.shape)) == {2}
-    assert set(png_row_filters(encode_png(depth, 1), depth.shape, 2)) == {4}
+    assert set(png_row_filters(encode_png(depth, 1), depth.shape, 2)) == {2}
     ok, searched = cv2.imencode(".png", depth, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     assert len(set(png_row_filters(searched.tobytes(), depth.shape, 2))) > 1
+
+
+def test_png_encoding_round_trips_every_kind_shape_and_level():
+    from edge.frame import FrameError
+    from edge.recording.codec import encode_png
+
+    rng = np.random.default_rng(4)
+    for shape, dtype in [((1, 1, 3), np.uint8), ((7, 5, 3), np.uint8), ((1, 9), np.uint8), ((9, 1), np.uint16),
+                         ((33, 17), np.uint16), ((40, 23), np.uint8)]:
+        img = rng.integers(0, np.iinfo(dtype).max + 1, size=shape, dtype=dtype)
+        for level in (0, 1, 9):
+            back = cv2.imdecode(np.frombuffer(encode_png(img, level), np.uint8), cv2.IMREAD_UNCHANGED)
+            if img.ndim == 3:
+                back = cv2.cvtColor(back, cv2.COLOR_BGR2RGB)
+            assert back.dtype == img.dtype and np.array_equal(back.reshape(img.shape), img), (shape, level)
+    for bad in (np.zeros((4, 4, 4), np.uint8), np.zeros((4, 4), np.float32), np.zeros((4, 4, 3), np.uint16)):
+        with pytest.raises(FrameError, match="PNG: expected"):
+            encode_png(bad)
+    with pytest.raises(FrameError, match="level"):
+        encode_png(np.zeros((2, 2), np.uint8), 10)
 
 
 def png_row_filters(png: bytes, shape, bytes_per_px: int = 1) -> list[int]:

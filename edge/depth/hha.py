@@ -18,12 +18,14 @@ with the same ``encode`` function:
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..frame import Intrinsics
 from . import hha_float32, hha_float64, hha_numba
+from .gravity import GravityEstimateError
 from .shared import (ENCODINGS, MIN_GRAVITY_NORMALS, HhaRanges, check_depth, check_gravity,
                      check_missing)
 
@@ -57,7 +59,11 @@ def compute_hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = 
     calls (what a stage does); without one each call allocates its own."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
-    compiled = hha_numba.use_numba(backend)
+    if backend not in hha_numba.BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(hha_numba.BACKENDS)}, got {backend!r}")
+    # only gupta has compiled kernels: the other encodings never import numba (a second's import
+    # that would otherwise land on a live stream's first frame)
+    compiled = encoding == "gupta" and hha_numba.use_numba(backend)
     if ranges is not None and not isinstance(ranges, HhaRanges):
         ranges = HhaRanges.from_dict(ranges)
     d = check_depth(depth_m, intrinsics)
@@ -91,6 +97,26 @@ def hha(depth_m: np.ndarray, intrinsics: Intrinsics, *, encoding: str = "gupta",
     return compute_hha(depth_m, intrinsics, encoding=encoding, gravity=gravity, camera_height=camera_height,
                        ranges=ranges, missing=missing, exact=exact, backend=backend,
                        workspace=workspace).image
+
+
+def warm_up(encoding: str, ranges: HhaRanges | None = None, backend: str = "auto") -> float:
+    """Run ``encoding`` once on a tiny slanted plane, with gravity estimated and given, so that
+    every import, first-call cost and (for ``gupta``) kernel compile is paid now: call it in a
+    stage's open(), not on a live stream's first frame. Returns the seconds taken."""
+    t = time.perf_counter()
+    if encoding == "gupta" and hha_numba.use_numba(backend):
+        hha_numba.warm_up()
+    w, h = 48, 40
+    intr = Intrinsics(40.0, 40.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    depth = np.broadcast_to(2.0 + 0.01 * np.arange(h, dtype=np.float32)[:, None], (h, w)).copy()
+    depth[:4, :6] = np.nan
+    try:
+        compute_hha(depth, intr, encoding=encoding, ranges=ranges, backend=backend, min_gravity_normals=10)
+    except GravityEstimateError:
+        pass  # a single plane may not determine "up"; the estimate's code has run
+    compute_hha(depth, intr, encoding=encoding, gravity=np.array([0.0, 1.0, 0.0]), camera_height=1.5,
+                ranges=ranges, backend=backend)
+    return time.perf_counter() - t
 
 
 def estimate_gravity(depth_m: np.ndarray, intrinsics: Intrinsics, *, missing: np.ndarray | None = None,

@@ -1,12 +1,16 @@
 """Pure conversions between frame arrays and the PNG files of a recording."""
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
+import deflate
 import numpy as np
 
 from ..frame import FrameError
+from ..readfile import read_bytes
 
 PNG_IEND = b"IEND\xaeB`\x82"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -36,27 +40,54 @@ def png16_to_depth(raw: np.ndarray, scale: float) -> np.ndarray:
     return d
 
 
-def encode_png(img: np.ndarray, level: int = 1) -> bytes:
-    """RGB uint8 HxWx3, or single-channel uint8/uint16 HxW, to PNG bytes."""
-    # One row filter per kind of image instead of libpng's per-row search over all five (the
-    # search is most of the encode time), and Z_RLE: after the row filter an image is mostly runs
-    # of equal bytes, which run-length matching finds at once (docs/benchmarks.md, "PNG encoding"):
-    # - colour: Sub (each pixel minus its left neighbour), 0.42-0.60x the search's encode time at
-    #   0.95-1.07x its size on rendered trees and a camera photo;
-    # - label maps: Up, which turns every row that repeats the one above into zeros; 0.30-0.45x
-    #   the time, sizes within 3 %, and 28-50 % smaller than without Z_RLE;
-    # - depth: Paeth, which predicts its smooth gradients; 0.67-0.84x the time, within 3 %.
-    if img.ndim == 3:
-        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
-        filt = cv2.IMWRITE_PNG_FILTER_SUB
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
+
+
+def png_scanlines(img: np.ndarray) -> tuple[bytes, int, int]:
+    """The filtered scanlines of a PNG of ``img`` (each row: its filter type byte, then the row),
+    with the IHDR bit depth and colour type.
+
+    One row filter per kind of image instead of libpng's per-row search over all five (the search
+    is most of libpng's encode time): colour Sub (each byte minus the same channel of the pixel to
+    its left), label maps and depth Up (each byte minus the one above: a row that repeats the one
+    above becomes zeros, and depth varies smoothly down a column). docs/benchmarks.md, "PNG encoding".
+    """
+    img = np.asarray(img)
+    if img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8:
+        rows, bpp, depth_bits, colour_type, filt = img.reshape(img.shape[0], -1), 3, 8, 2, 1
+    elif img.ndim == 2 and img.dtype == np.uint8:
+        rows, bpp, depth_bits, colour_type, filt = img, 1, 8, 0, 2
+    elif img.ndim == 2 and img.dtype == np.uint16:
+        rows = np.ascontiguousarray(img, dtype=">u2").view(np.uint8).reshape(img.shape[0], -1)
+        bpp, depth_bits, colour_type, filt = 2, 16, 0, 2
     else:
-        filt = cv2.IMWRITE_PNG_FILTER_UP if img.dtype == np.uint8 else cv2.IMWRITE_PNG_FILTER_PAETH
-    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level), cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-              cv2.IMWRITE_PNG_FILTER, filt]
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), params)
-    if not ok:
-        raise FrameError(f"PNG encoding failed for an array of {img.dtype} {img.shape}")
-    return buf.tobytes()
+        raise FrameError(f"PNG: expected RGB uint8 HxWx3 or uint8/uint16 HxW, got {img.dtype} {img.shape}")
+    h, n = rows.shape
+    out = np.empty((h, n + 1), np.uint8)
+    out[:, 0] = filt
+    if filt == 1:  # Sub; uint8 arithmetic wraps modulo 256 as PNG's filters do
+        out[:, 1:bpp + 1] = rows[:, :bpp]
+        np.subtract(rows[:, bpp:], rows[:, :-bpp], out=out[:, bpp + 1:])
+    else:  # Up
+        out[0, 1:] = rows[0]
+        np.subtract(rows[1:], rows[:-1], out=out[1:, 1:])
+    return out.tobytes(), depth_bits, colour_type
+
+
+def encode_png(img: np.ndarray, level: int = 1) -> bytes:
+    """RGB uint8 HxWx3, or single-channel uint8/uint16 HxW, to PNG bytes (``level`` 0-9: 0 stores,
+    higher compresses harder).
+
+    The scanlines are compressed with libdeflate: at level 1, 0.4x the time of zlib's fastest
+    setting at a smaller size (docs/benchmarks.md, "PNG encoding")."""
+    if not 0 <= int(level) <= 9:
+        raise FrameError(f"PNG: compression level must be 0..9, got {level}")
+    data, depth_bits, colour_type = png_scanlines(img)
+    h, w = np.asarray(img).shape[:2]
+    header = struct.pack(">IIBBBBB", w, h, depth_bits, colour_type, 0, 0, 0)
+    return b"".join((PNG_MAGIC, _chunk(b"IHDR", header), _chunk(b"IDAT", deflate.zlib_compress(data, int(level))),
+                     _chunk(b"IEND", b"")))
 
 
 def decode_png(data: bytes, where: str, *, kind: str) -> np.ndarray:
@@ -92,11 +123,4 @@ def decode_png(data: bytes, where: str, *, kind: str) -> np.ndarray:
 
 
 def read_png(path: Path, kind: str) -> np.ndarray:
-    where = str(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise RecordingError(f"{where}: missing file") from None
-    except OSError as exc:
-        raise RecordingError(f"{where}: cannot read ({exc.strerror})") from None
-    return decode_png(data, where, kind=kind)
+    return decode_png(read_bytes(path, RecordingError), str(path), kind=kind)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from ..depth.gravity import GravityEstimateError, GravityUnsupported
-from ..depth.hha import ENCODINGS, HhaRanges, compute_hha
+from ..depth.hha import ENCODINGS, HhaRanges, compute_hha, warm_up
 from ..depth.resample import decimate, upsample_nearest
 from ..depth.shared import MIN_GRAVITY_NORMALS, unit_vector3
 from ..frame import Frame
@@ -153,9 +153,8 @@ class HhaStage:
             from ..depth import hha_numba
 
             self.workspace = hha_numba.Workspace()  # scratch buffers reused frame to frame
-            if hha_numba.numba_available():
-                # compile (first run on a machine) or load the cached kernels now, not on frame 1
-                ctx.log.debug("hha: numba kernels ready in %.2f s", hha_numba.warm_up())
+        # imports, first calls and compiled kernels now, not on a live stream's first frame
+        ctx.log.debug("hha: %s ready in %.2f s", self.encoding, warm_up(self.encoding, self.rng))
 
     def process(self, frame: Frame) -> Frame:
         depth = frame.best_depth

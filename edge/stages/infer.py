@@ -40,10 +40,18 @@ class InferConfig:
     #: the bundle's probe disagrees with its reference on this CPU: fallback = run the graph unfused
     #: (faithful, slower) and say so; refuse = do not start; off = do not run the probe
     self_test: str = "fallback"
+    #: onnxruntime's graph optimisation: all = QDQ pairs fused into int8 kernels (the fast path);
+    #: basic or disabled = the graph as written, numerically faithful on every CPU (about twice the
+    #: CPU time): to score a bundle the faithful way on a new CPU
+    optimization: str = "all"
 
     def validate(self) -> None:
+        from ..infer.session import OPTIMIZATION
+
         if not 1 <= self.threads <= 256:
             raise ValueError(f"threads: expected 1..256, got {self.threads}")
+        if self.optimization not in OPTIMIZATION:
+            raise ValueError(f"optimization: expected one of {', '.join(OPTIMIZATION)}, got {self.optimization!r}")
         if self.self_test not in SELF_TEST_CHOICES:
             raise ValueError(f"self_test: expected one of {', '.join(SELF_TEST_CHOICES)}, got {self.self_test!r}")
         if self.classes not in TABLES:
@@ -95,7 +103,7 @@ class InferenceStage:
         self.ctx = ctx
         self.bundle = load_bundle(self.cfg.bundle)
         self.session, self.providers = create_session(self.bundle.onnx_path, self.cfg.providers or None,
-                                                         self.cfg.threads, self.cfg.spin)
+                                                         self.cfg.threads, self.cfg.spin, self.cfg.optimization)
         check_onnx_io(self.bundle, self.session)
         wanted = self.cfg.providers or []
         if wanted and self.providers[0] != wanted[0]:

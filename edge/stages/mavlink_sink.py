@@ -3,8 +3,8 @@
 Thin adapter: consume() only stores the newest frame (it never waits on the link), and
 two threads of its own do the talking:
 - the heartbeat thread sends HEARTBEAT at 1 Hz whether or not frames flow;
-- the sender thread, at fixed rates at most, takes the newest frame it has not used yet as soon
-  as one arrives and its kind is due, skips it if it is older than max_age_ms, computes the hint (edge.mavlink.obstacle,
+- the sender thread, at fixed rates (RateSchedule), takes the newest frame it has not used yet as
+  soon as one arrives near its kind's slot, skips it if it is older than max_age_ms, computes the hint (edge.mavlink.obstacle,
   edge.mavlink.leafgrid) and sends OBSTACLE_DISTANCE (+ optional DISTANCE_SENSOR),
   NAMED_VALUE_FLOAT leaf_frac / wood_frac and the TUNNEL leaf grid.
 A lost link is counted (ctx.count: send_errors, connect_errors, reconnects) and
@@ -23,7 +23,11 @@ import numpy as np
 
 from ..frame import Frame
 from ..mavlink import messages
+from ..mavlink.leafgrid import PAYLOAD_TYPE, encode, frame_fractions, leaf_grid
 from ..mavlink.messages import MAV_DISTANCE_SENSOR_LASER
+from ..mavlink.obstacle import (LEAF_IDS, UINT16_MAX, WOOD_IDS, band_rows, encode_distances, obstacle_message,
+                                sector_distances, sector_geometry)
+from ..mavlink.rules import check_obstacle_distance
 from ..stage import NEWEST, StageContext
 
 HEARTBEAT_PERIOD_S = 1.0
@@ -144,14 +148,10 @@ class HintMessages:
 
     def class_ids(self):
         """(wood, leaf, obstacle) class ids of the label table."""
-        from ..mavlink.obstacle import LEAF_IDS, WOOD_IDS
-
         wood, leaf = WOOD_IDS[self.cfg.classes], LEAF_IDS[self.cfg.classes]
         return wood, leaf, (wood + leaf if self.cfg.obstacles == "wood+leaf" else wood)
 
     def geometry(self, frame: Frame):
-        from ..mavlink.obstacle import sector_geometry
-
         key = (frame.intrinsics, self.cfg.sectors, self.cfg.mounting_yaw_deg)
         if key != self._geom_key:
             self._geom_key, self._geom = key, sector_geometry(frame.intrinsics, self.cfg.sectors,
@@ -161,8 +161,6 @@ class HintMessages:
     def obstacle(self, frame: Frame, labels):
         """The OBSTACLE_DISTANCE fields (edge.mavlink.obstacle.ObstacleDistance), None when no sector
         was looked at."""
-        from ..mavlink.obstacle import encode_distances, obstacle_message, sector_distances
-
         c = self.cfg
         geom = self.geometry(frame)
         _, _, obstacle_ids = self.class_ids()
@@ -178,8 +176,6 @@ class HintMessages:
     def distance_sensor(self, frame: Frame, msg) -> messages.Builder | None:
         """DISTANCE_SENSOR for the forward sector of ``msg``, None when no sector faces forward or
         it was not looked at."""
-        from ..mavlink.obstacle import UINT16_MAX, band_rows
-
         j = self.geometry(frame).forward_sector()
         if j is None or msg.distances[j] == UINT16_MAX:
             return None
@@ -192,8 +188,6 @@ class HintMessages:
 
     def fractions(self, frame: Frame, labels) -> list[messages.Builder] | None:
         """NAMED_VALUE_FLOAT leaf_frac and wood_frac, None when the frame has no labelled pixel."""
-        from ..mavlink.leafgrid import frame_fractions
-
         wood, leaf, _ = self.class_ids()
         leaf_frac, wood_frac = frame_fractions(labels, wood, leaf)
         if math.isnan(leaf_frac):
@@ -204,8 +198,6 @@ class HintMessages:
 
     def grid(self, frame: Frame, labels) -> list[messages.Builder]:
         """The TUNNEL messages that carry the leaf grid."""
-        from ..mavlink.leafgrid import PAYLOAD_TYPE, encode, leaf_grid
-
         c = self.cfg
         wood, leaf, _ = self.class_ids()
         grid = leaf_grid(labels, c.grid_cols, c.grid_rows, wood, leaf, seq=frame.seq)
@@ -214,12 +206,27 @@ class HintMessages:
 
 
 class RateSchedule:
-    """When each hint kind is next due at its fixed rate, and which frame it used last."""
+    """When each hint kind is next due at its fixed rate, and which frame it used last.
+
+    The slots lie on a fixed grid, so the long-run rate is exact. In the half period before its
+    slot a kind goes out as soon as a frame arrives (one that arrived inside that window); at the
+    slot itself it takes the newest frame it has not used. With frames at twice the hint rate
+    (30 fps, 15 Hz) every other frame then goes out the moment it arrives, instead of waiting up
+    to a frame period for the slot.
+    """
 
     def __init__(self, periods: dict[str, float], now: float) -> None:
         self.period = dict(periods)
         self.due = dict.fromkeys(periods, now)
         self.used: dict[str, tuple[int, int] | None] = dict.fromkeys(periods)
+
+    def opens(self, kind: str) -> float:
+        """Where the window before ``kind``'s next slot starts."""
+        return self.due[kind] - 0.5 * self.period[kind]
+
+    def next_send(self, kind: str, arrived: float) -> float:
+        """The earliest time ``kind`` may go out with a frame that arrived at ``arrived``."""
+        return max(self.opens(kind), arrived) if arrived >= self.opens(kind) else self.due[kind]
 
     def claim(self, kind: str, key: tuple[int, int], now: float) -> None:
         """``kind`` goes out now from the frame ``key``: its next slot keeps the fixed rate, but after
@@ -244,6 +251,7 @@ class MavlinkSink:
         self.cfg = config
         self.hints = HintMessages(config)
         self._latest: Frame | None = None
+        self._latest_arrived = 0.0  # monotonic seconds
         self._latest_lock = threading.Lock()
         self._stop = threading.Event()
         # set by consume(): the sender sends a due hint as soon as a new frame is there, instead of
@@ -285,7 +293,7 @@ class MavlinkSink:
 
     def consume(self, frame: Frame) -> None:
         with self._latest_lock:
-            self._latest = frame
+            self._latest, self._latest_arrived = frame, time.monotonic()
         self._new_frame.set()
 
     def flush(self) -> None:
@@ -330,11 +338,11 @@ class MavlinkSink:
             self._new_frame.wait(min(max(0.0, wait), SENDER_POLL_S))
 
     def _send_due(self, schedule: RateSchedule, pending: list[float]) -> None:
-        """Send each hint kind that is due and has a frame it has not used yet (unless that frame is
-        older than max_age_ms); the due times of the kinds whose slot is still to come go into
-        ``pending``."""
+        """Send each hint kind that may go out (RateSchedule.next_send) and has a frame it has not
+        used yet (unless that frame is older than max_age_ms); the times of the kinds still to go out
+        go into ``pending``."""
         with self._latest_lock:
-            frame = self._latest
+            frame, arrived = self._latest, self._latest_arrived
         if frame is None:
             return
         key = (frame.seq, frame.t_capture_ns)
@@ -344,8 +352,9 @@ class MavlinkSink:
         for kind in KINDS:
             if schedule.used[kind] == key:
                 continue
-            if now < schedule.due[kind]:
-                pending.append(schedule.due[kind])
+            send_at = schedule.next_send(kind, arrived)
+            if now < send_at:
+                pending.append(send_at)
                 continue
             schedule.claim(kind, key, now)
             if (time.monotonic_ns() - frame.t_capture_ns) / 1e6 > self.cfg.max_age_ms:
@@ -376,8 +385,6 @@ class MavlinkSink:
         return msg
 
     def _send_obstacles(self, frame: Frame) -> None:
-        from ..mavlink.rules import check_obstacle_distance
-
         msg = self.obstacle_message(frame)
         if msg is None:
             return

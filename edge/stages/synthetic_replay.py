@@ -79,6 +79,8 @@ class SyntheticReplaySource:
         # on the clean depth alone; computed once, not once per loop
         self._kept: dict[int, np.ndarray] = {}
         self._kept_bytes = 0
+        if self.cfg.noise:
+            np.random.default_rng(self.cfg.noise_seed)  # numpy imports its generators on first use: now, not on frame 1
         if "species" not in self.inner.reader.meta:
             ctx.log.warning("%s: not a sim recording (no 'species' in meta.json); replaying it anyway", self.cfg.path)
 
