@@ -27,6 +27,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from .readfile import read_bytes
 from .registry import KINDS, resolve
 from .stage import declared, graph_option_problems
 
@@ -214,16 +215,12 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             where = "default config"
         else:
             p = Path(path)
+            data = read_bytes(p, ConfigError, missing="config file not found",
+                              directory="is a directory, not a config file (TOML)", what="the config")
             try:
-                text = p.read_text()
-            except FileNotFoundError:
-                raise ConfigError(f"{p}: config file not found") from None
-            except IsADirectoryError:
-                raise ConfigError(f"{p}: is a directory, not a config file (TOML)") from None
+                text = data.decode()
             except UnicodeDecodeError:
                 raise ConfigError(f"{p}: not a text file; a config is TOML") from None
-            except OSError as exc:
-                raise ConfigError(f"{p}: cannot read the config ({exc.strerror or exc})") from None
             where = str(p)
     else:
         where = "config"

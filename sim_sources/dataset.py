@@ -212,8 +212,28 @@ class _Worker:
 _worker: _Worker | None = None  # the one per worker process (set by the pool initializer)
 
 
-def _init_worker(q) -> None:
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent() -> None:
+    """Linux: the kernel sends this process SIGTERM when the run that started it dies. A worker of
+    a killed run otherwise stops at its next frame and then waits on the pool's queue for good."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+
+
+def _init_worker(q, run_pid: int) -> None:
     global _worker
+    _die_with_parent()
+    if os.getppid() != run_pid:
+        os._exit(1)  # the run died before the signal was armed
     os.environ["LP_NUM_THREADS"] = "1"  # before the first GL context of this process
     _worker = _Worker(q)
 
@@ -240,7 +260,7 @@ def generate(jobs: list[TreeJob], workers: int = 2, show_progress: bool = True, 
         q = ctx.Queue()
         os.environ.setdefault("LP_NUM_THREADS", "1")
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx,
-                                 initializer=_init_worker, initargs=(q,)) as pool:
+                                 initializer=_init_worker, initargs=(q, os.getpid())) as pool:
             futures = [pool.submit(_run_job, j) for j in todo]
             pending = set(futures)
             while pending:

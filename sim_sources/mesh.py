@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .tree import LEAF, Tree
+from .tree import LEAF, Tree, cross3
 
 #: material ids (vertex attribute): bark is 0, leaves are 1 + leaf shape index
 BARK = 0
@@ -81,7 +81,7 @@ def _tube(points: np.ndarray, radii: np.ndarray, frames: np.ndarray, sides: int,
         zs /= np.linalg.norm(zs, axis=1, keepdims=True)
         xs -= zs * (xs * zs).sum(1, keepdims=True)
         xs /= np.maximum(np.linalg.norm(xs, axis=1, keepdims=True), 1e-12)
-        ys = np.cross(zs, xs)
+        ys = cross3(zs, xs)
     else:
         xs, ys = F[:, :, 0], F[:, :, 1]
     phi = np.linspace(0, 2 * math.pi, sides, endpoint=False)
@@ -160,7 +160,7 @@ def build_mesh(tree: Tree, sides: tuple[int, ...], flare: float = 0.0, lobes: in
         half = (lv.width / 2.0)[:, None] * lv.across
         tip = lv.along * lv.length[:, None]
         corners = np.stack([lv.base - half, lv.base + half, lv.base + half + tip, lv.base - half + tip], axis=1)
-        nrm = np.cross(lv.across, lv.along)
+        nrm = cross3(lv.across, lv.along)
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         quad_uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
         parts_p.append(corners.reshape(-1, 3))

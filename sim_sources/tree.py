@@ -59,6 +59,19 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) arrays: the same products and differences, so the same bits, without
+    np.cross's per-call axis handling, which cost a third of a tree's generation (thousands of
+    calls on a few vectors each)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
 def rot_axis(axis: np.ndarray, a: float) -> np.ndarray:
     """Rotation by ``a`` about unit ``axis`` (Rodrigues)."""
     x, y, z = axis
@@ -195,7 +208,7 @@ class _Grower:
         z = R[:, 2]
         up = np.array([0.0, 0.0, 1.0])
         decl = math.acos(min(max(z[2], -1.0), 1.0))
-        axis = np.cross(z, up)
+        axis = cross3(z, up)
         n = np.linalg.norm(axis)
         if n < 1e-9:
             return R
@@ -340,10 +353,10 @@ class _Grower:
         up = np.array([0.0, 0.0, 1.0])
         up_p = up - along * (along @ up)[:, None]
         ok = np.linalg.norm(up_p, axis=1) > 1e-6
-        ang = np.arctan2(np.einsum("ni,ni->n", np.cross(normal, up_p), along), np.einsum("ni,ni->n", normal, up_p))
+        ang = np.arctan2(np.einsum("ni,ni->n", cross3(normal, up_p), along), np.einsum("ni,ni->n", normal, up_p))
         ang = np.where(ok, ang * sp.leaf_bend, 0.0)
         c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
-        across = across * c + np.cross(along, across) * s + along * (along * across).sum(1, keepdims=True) * (1 - c)
+        across = across * c + cross3(along, across) * s + along * (along * across).sum(1, keepdims=True) * (1 - c)
         size = sp.leaf_scale * sp.sim.leaf_factor * np.exp(self.rng.normal(0, 0.12, n))
         tint = self.rng.uniform(0.8, 1.15, n)
         self.leaf_parts.append((base, along, across, size, size * sp.leaf_scale_x, tint))

@@ -104,3 +104,26 @@ def make_frame(intr, seq=0, seed=None, labels=True):
 @pytest.fixture
 def frame_factory(small_intrinsics):
     return lambda seq=0, **kw: make_frame(small_intrinsics, seq, **kw)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """A toy training set (training.toydata): 2 species x 2 instances x 3 frames, so the default
+    split trains on 6 frames and tests on 6; one per test module, read-only."""
+    from training.toydata import make_toy_dataset
+
+    return make_toy_dataset(tmp_path_factory.mktemp("toy") / "data", species=2, instances=2, frames=3)
+
+
+def toy_run_dict(root, out, name: str, defaults: dict, **sections) -> dict:
+    """A training config (a dict for training.config.from_dict) for a tiny sync run of rgb_hha on
+    ``root`` at 45x37 in batches of 2, written to OUT/NAME; ``defaults`` (a test module's own)
+    and then ``sections`` update its sections key by key."""
+    d = {"run": {"name": name, "out": str(out), "threads": 1},
+         "data": {"root": str(root), "width": 45, "height": 37},
+         "model": {"arch": "rgb_hha", "width_mult": 0.125, "pretrained": False},
+         "schedule": {"mode": "sync", "batch_size": 2}}
+    for part in (defaults, sections):
+        for k, v in part.items():
+            d.setdefault(k, {}).update(v)
+    return d

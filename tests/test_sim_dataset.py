@@ -12,7 +12,12 @@ import pytest
 from tests.conftest import PY, ROOT, arborseg
 from tests.sim_helpers import require_egl
 
-GEN = ["sim", "generate", "--species", "quaking_aspen,sassafras", "--instances", "1", "--size", "64x53", "--quiet"]
+# the two presets that build fastest: these tests are about the frames and files, not the trees
+GEN = ["sim", "generate", "--species", "ca_black_oak,eastern_cottonwood", "--instances", "1", "--size", "64x53",
+       "--quiet"]
+FRAMES = 4
+# the GEN runs several tests read: two workers, one worker, two workers on another seed
+SETTINGS = {"a": ["--workers", "2"], "b": ["--workers", "1"], "c": ["--workers", "2", "--seed", "1"]}
 
 
 def tree_files(root: Path) -> dict[str, bytes]:
@@ -25,20 +30,31 @@ def egl():
     require_egl()
 
 
+@pytest.fixture(scope="module")
+def generated(egl, tmp_path_factory):
+    """The folder of GEN with FRAMES frames a tree and SETTINGS[key], rendered once for the module."""
+    done = {}
+
+    def get(key):
+        if key not in done:
+            out = tmp_path_factory.mktemp(f"gen-{key}")
+            arborseg(*GEN, "--frames", str(FRAMES), "--out", out, *SETTINGS[key], check=True, timeout=300)
+            done[key] = out
+        return done[key]
+
+    return get
+
+
 @pytest.mark.slow
-def test_same_seed_same_bytes_whatever_the_workers(egl, tmp_path):
-    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    arborseg(*GEN, "--frames", "4", "--out", a, "--workers", "2", check=True, timeout=300)
-    arborseg(*GEN, "--frames", "4", "--out", b, "--workers", "1", check=True, timeout=300)
-    arborseg(*GEN, "--frames", "4", "--out", c, "--workers", "2", "--seed", "1", check=True, timeout=300)
-    fa, fb, fc = tree_files(a), tree_files(b), tree_files(c)
-    assert len([k for k in fa if k.endswith(".png")]) == 2 * 4 * 3  # rgb, depth, labels per frame
+def test_same_seed_same_bytes_whatever_the_workers(generated):
+    fa, fb, fc = (tree_files(generated(k)) for k in "abc")
+    assert len([k for k in fa if k.endswith(".png")]) == 2 * FRAMES * 3  # rgb, depth, labels per frame
     assert fa.keys() == fb.keys()
     for k in fa:
         assert fa[k] == fb[k], f"{k} differs between two runs with the same seed"
-    assert fa["quaking_aspen_00/rgb/000002.png"] != fc["quaking_aspen_00/rgb/000002.png"]
-    meta = json.loads(fa["quaking_aspen_00/meta.json"])
-    assert meta["species"] == "quaking_aspen" and meta["instance"] == 0 and meta["seed"] == 0
+    assert fa["ca_black_oak_00/rgb/000002.png"] != fc["ca_black_oak_00/rgb/000002.png"]
+    meta = json.loads(fa["ca_black_oak_00/meta.json"])
+    assert meta["species"] == "ca_black_oak" and meta["instance"] == 0 and meta["seed"] == 0
     assert {"sun_elevation_deg", "sun_azimuth_deg"} <= set(meta["sun"]) and "axial" in meta["noise_defaults"]
     assert meta["intrinsics"]["width"] == 64 and meta["intrinsics"]["fx"] == pytest.approx(365.5 / 8)
 
@@ -61,14 +77,13 @@ def test_sampled_trees_same_bytes_and_their_draws_in_meta(egl, tmp_path):
 
 
 @pytest.mark.slow
-def test_recording_carries_ground_truth_and_geometry(egl, tmp_path):
+def test_recording_carries_ground_truth_and_geometry(generated):
     import numpy as np
 
     from edge.recording import RecordingReader
 
-    arborseg(*GEN, "--frames", "3", "--out", tmp_path, "--workers", "1", check=True, timeout=300)
-    r = RecordingReader(tmp_path / "sassafras_00")
-    assert len(r) == 3
+    r = RecordingReader(generated("b") / "eastern_cottonwood_00")
+    assert len(r) == FRAMES
     for rec in r:
         f = rec.frame
         assert f.gt_labels is not None and set(np.unique(f.gt_labels)) <= {0, 1, 2, 3, 4, 5}
@@ -85,17 +100,24 @@ def _count_frames(root: Path) -> int:
     return sum(len(p.read_bytes().splitlines()) for p in root.glob("*/frames.jsonl"))
 
 
+def _start_generate(out: Path, frames: int, workers: int, until_frames: int) -> subprocess.Popen:
+    """A `sim generate` run of GEN in a session of its own, once it has written ``until_frames``."""
+    cmd = [PY, "-m", "edge.cli.main", *GEN, "--frames", str(frames), "--out", str(out), "--workers", str(workers)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 240
+    while _count_frames(out) < until_frames and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    if proc.poll() is not None:
+        pytest.fail("the run ended before it could be killed")
+    return proc
+
+
 @pytest.mark.slow
 def test_kill_mid_run_then_rerun_gives_the_complete_set(egl, tmp_path):
     frames = 30
     killed = tmp_path / "killed"
-    cmd = [PY, "-m", "edge.cli.main", *GEN, "--frames", str(frames), "--out", str(killed), "--workers", "2"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = _start_generate(killed, frames, workers=2, until_frames=8)
     try:
-        deadline = time.monotonic() + 240
-        while _count_frames(killed) < 8 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        assert proc.poll() is None, "the run ended before it could be killed"
         os.killpg(proc.pid, signal.SIGKILL)  # the whole run: main process and workers
         proc.wait(timeout=30)
     finally:
@@ -106,7 +128,7 @@ def test_kill_mid_run_then_rerun_gives_the_complete_set(egl, tmp_path):
     p = arborseg(*GEN, "--frames", str(frames), "--out", killed, "--workers", "2", check=True, timeout=300)
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["frames_skipped"] >= 8 and summary["frames_rendered"] == 2 * frames - summary["frames_skipped"]
-    for tree in ("quaking_aspen_00", "sassafras_00"):
+    for tree in ("ca_black_oak_00", "eastern_cottonwood_00"):
         seqs = [json.loads(l)["seq"] for l in (killed / tree / "frames.jsonl").read_text().splitlines()]
         assert seqs == list(range(frames)), f"{tree}: frames missing or duplicated"
         assert len(list((killed / tree / "rgb").glob("*.png"))) == frames
@@ -123,17 +145,17 @@ def test_kill_mid_run_then_rerun_gives_the_complete_set(egl, tmp_path):
 
 
 @pytest.mark.slow
-def test_stats_reports_class_shares_and_species_split(egl, tmp_path):
-    arborseg(*GEN, "--frames", "3", "--out", tmp_path, "--workers", "2", check=True, timeout=300)
-    p = arborseg("sim", "stats", tmp_path, "--json", check=True)
+def test_stats_reports_class_shares_and_species_split(generated):
+    root = generated("a")
+    p = arborseg("sim", "stats", root, "--json", check=True)
     s = json.loads(p.stdout)
-    assert s["recordings"] == 2 and s["frames"] == 6
+    assert s["recordings"] == 2 and s["frames"] == 2 * FRAMES
     assert sum(s["class_percent"].values()) == pytest.approx(100, abs=0.01)
-    assert set(s["species"]) == {"quaking_aspen", "sassafras"}
-    assert s["species"]["sassafras"]["frame_share_percent"] == pytest.approx(50)
+    assert set(s["species"]) == {"ca_black_oak", "eastern_cottonwood"}
+    assert s["species"]["eastern_cottonwood"]["frame_share_percent"] == pytest.approx(50)
     assert s["paper_table_i"]["leaf"] == 22.6
-    text = arborseg("sim", "stats", tmp_path, check=True).stdout
-    assert "paper Table I" in text and "sassafras" in text
+    text = arborseg("sim", "stats", root, check=True).stdout
+    assert "paper Table I" in text and "eastern_cottonwood" in text
 
 
 @pytest.mark.slow
@@ -155,13 +177,13 @@ def test_bad_species_file_names_key_in_the_cli(tmp_path):
 
 @pytest.mark.slow
 def test_bench_prints_one_json_object(egl):
-    p = arborseg("sim", "bench", "--json", "--frames", "3", "--size", "64x53", "--species", "quaking_aspen",
+    p = arborseg("sim", "bench", "--json", "--frames", "3", "--size", "64x53", "--species", "ca_black_oak",
                  check=True, timeout=300)
     r = json.loads(p.stdout)
     assert r["name"] == "sim" and r["n"] == 3 and r["size"] == "64x53"
     assert r["median_ms"] > 0 and r["fps"] == pytest.approx(1000 / r["median_ms"])
     assert r["median_ms"] >= r["render_median_ms"] and r["bytes_per_frame"] > 0
-    assert set(r["per_species"]) == {"quaking_aspen"} and r["per_species"]["quaking_aspen"]["triangles"] > 1000
+    assert set(r["per_species"]) == {"ca_black_oak"} and r["per_species"]["ca_black_oak"]["triangles"] > 1000
 
 
 def test_sim_help_does_not_import_gl():
@@ -181,6 +203,34 @@ def test_bench_module_speaks_the_edge_bench_protocol(egl):
 
     p = argparse.ArgumentParser()
     bench.add_arguments(p)
-    r = bench.run(p.parse_args(["--frames", "2", "--size", "64x53", "--species", "sassafras"]))
-    assert r["name"] == "sim" and r["n"] == 2 and set(r["per_species"]) == {"sassafras"}
+    r = bench.run(p.parse_args(["--frames", "2", "--size", "64x53", "--species", "ca_black_oak"]))
+    assert r["name"] == "sim" and r["n"] == 2 and set(r["per_species"]) == {"ca_black_oak"}
     assert {"median_ms", "p99_ms", "fps"} <= set(r)
+
+
+@pytest.mark.slow
+def test_a_killed_run_leaves_no_worker_behind(egl, tmp_path):
+    """SIGKILL of the run alone (not its process group, as a supervisor or the OOM killer does): its
+    worker must not stay behind, rendering or waiting on the pool's queue."""
+    out = tmp_path / "killed"
+    proc = _start_generate(out, 400, workers=1, until_frames=2)
+    try:
+        proc.kill()
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 20
+        alive = True
+        while alive and time.monotonic() < deadline:
+            try:
+                os.killpg(proc.pid, 0)  # the run's session: its worker, if one is left
+                time.sleep(0.1)
+            except ProcessLookupError:
+                alive = False
+        assert not alive, "a worker outlived the killed run"
+        frames = _count_frames(out)
+        time.sleep(1.0)
+        assert _count_frames(out) == frames < 800
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass

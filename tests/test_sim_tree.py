@@ -1,4 +1,5 @@
 """Species files, the Weber & Penn generator, meshes and the spiral trajectory: pure numpy, no GL."""
+import functools
 import json
 import math
 
@@ -12,6 +13,12 @@ from sim_sources.species import SpeciesError, load, load_file
 from sim_sources.tree import BRANCH, LEAF, TRUNK, TWIG, generate, shape_ratio
 
 SIX = ["black_tupelo", "ca_black_oak", "eastern_cottonwood", "quaking_aspen", "sassafras", "weeping_willow"]
+
+
+@functools.lru_cache(maxsize=None)
+def tree_of(name: str, seed: int = 0):
+    """The tree of a bundled preset, generated once for the tests that only read it (seconds each)."""
+    return generate(load(name), seed)
 
 
 def test_six_bundled_species_load():
@@ -77,8 +84,9 @@ def test_shape_ratio_published_forms():
 
 @pytest.mark.slow
 def test_generator_is_deterministic_per_seed():
-    sp = load("sassafras")
-    a, b, c = generate(sp, 11), generate(sp, 11), generate(sp, 12)
+    # the willow has four levels and forks at its base: every path of the generator draws
+    sp = load("weeping_willow")
+    a, b, c = tree_of("weeping_willow", 0), generate(sp, 0), generate(sp, 1)
     assert len(a.stems) == len(b.stems)
     for s, t in zip(a.stems, b.stems):
         np.testing.assert_array_equal(s.points, t.points)
@@ -90,7 +98,7 @@ def test_generator_is_deterministic_per_seed():
 def test_levels_map_to_classes_and_tree_is_grounded():
     for n in ("quaking_aspen", "black_tupelo"):
         sp = load(n)
-        t = generate(sp, 0)
+        t = tree_of(n)
         by_level = {}
         for s in t.stems:
             by_level.setdefault(s.level, set()).add(s.label)
@@ -107,7 +115,7 @@ def test_levels_map_to_classes_and_tree_is_grounded():
 
 @pytest.mark.slow
 def test_species_differ_in_structure():
-    stats = {n: generate(load(n), 0) for n in SIX}
+    stats = {n: tree_of(n) for n in SIX}
     leaves = {n: t.leaves.count for n, t in stats.items()}
     per_level = {n: tuple(t.stats["stems_per_level"]) for n, t in stats.items()}
     assert len(set(per_level.values())) == 6
@@ -124,7 +132,7 @@ def test_species_differ_in_structure():
 @pytest.mark.slow
 def test_mesh_labels_and_leaf_mask():
     sp = load("quaking_aspen")
-    t = generate(sp, 0)
+    t = tree_of("quaking_aspen")
     m = tree_mesh(t, sp)
     assert m.indices.max() < m.positions.shape[0]
     assert set(np.unique(m.labels)) == {TRUNK, BRANCH, TWIG, LEAF}

@@ -44,18 +44,63 @@ def runs(tmp_path_factory):
     return out
 
 
+def cli(*args):
+    """`arborseg ARGS` inside this process, which has torch loaded already (a new process spends
+    seconds importing it): (return code, stdout, stderr). Every verb tested here also runs as a
+    real process at least once; this covers its other cases."""
+    import contextlib
+    import io
+    import logging
+
+    from edge.cli.main import main
+
+    argv = [str(a) for a in args]
+    log = logging.getLogger("arborseg.train")
+    state = list(log.handlers), log.level, log.propagate, sys.argv
+    out, err = io.StringIO(), io.StringIO()
+    sys.argv = ["arborseg", *argv]  # as the console script sees it (eval --bundle records its command)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = main(argv)
+    finally:
+        for h in log.handlers[len(state[0]):]:  # `train` adds its stderr handler once per process
+            log.removeHandler(h)
+        log.setLevel(state[1])
+        log.propagate, sys.argv = state[2], state[3]
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def exported(runs, tmp_path_factory):
+    """The float32 bundle of a run, exported once: (return code, stderr, bundle folder). The
+    edge_lite one by a real process, the others in this one."""
+    done = {}
+
+    def get(name):
+        if name not in done:
+            bundle = tmp_path_factory.mktemp(f"bundle-{name}")
+            if name == "edge_lite":
+                p = arborseg("export", runs[name], "--out", bundle, timeout=300)
+                done[name] = (p.returncode, p.stderr, bundle)
+            else:
+                rc, _, err = cli("export", runs[name], "--out", bundle)
+                done[name] = (rc, err, bundle)
+        return done[name]
+
+    return get
+
+
 def ort_labels(sess, feeds):
     return sess.run(["logits"], feeds)[0].argmax(1)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["edge_lite", "rgb", "edge_lite_pool2", "edge_lite_fine"])
-def test_export_bundle_and_parity(runs, tmp_path, name):
+def test_export_bundle_and_parity(runs, exported, name):
     arch = RUNS[name][0]
     h, w = SIZES[name]
-    bundle = tmp_path / "bundle"
-    p = arborseg("export", runs[name], "--out", bundle, timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
+    rc, err, bundle = exported(name)
+    assert rc == 0, err[-2000:]
     meta = json.loads((bundle / "model.json").read_text())
     for key in ("architecture", "classes", "palette", "inputs", "outputs", "depth_encoding", "training_data",
                 "metrics", "source_commit", "input_size"):
@@ -89,9 +134,8 @@ def test_export_bundle_and_parity(runs, tmp_path, name):
 @pytest.mark.slow
 def test_export_at_deployment_size_runs_at_training_scale(runs, tmp_path):
     bundle = tmp_path / "b2"
-    p = arborseg("export", runs["edge_lite"], "--out", bundle, "--size", "90x74", "--int8", "--bench", "3",
-                 timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
+    rc, _, err = cli("export", runs["edge_lite"], "--out", bundle, "--size", "90x74", "--int8", "--bench", "3")
+    assert rc == 0, err[-2000:]
     meta = json.loads((bundle / "model.json").read_text())
     assert meta["input_size"] == [90, 74] and meta["architecture"]["internal_scale"] == pytest.approx(0.5)
     # rounding the weights of a barely trained net (near-tie logits) flips a few pixels: the bar is 99 %
@@ -100,8 +144,8 @@ def test_export_at_deployment_size_runs_at_training_scale(runs, tmp_path):
     assert (bundle / q["file"]).exists() and q["calibration_frames"] > 0
     assert set(q["pixel_accuracy"]) == {"fp32", "int8"} and q["accuracy_delta"] is not None
     assert q["speed_int8"]["median_ms"] > 0 and meta["speed"]["onnxruntime_cpu_2_threads"]["n"] == 3
-    bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "b3", "--size", "90x20")
-    assert bad.returncode == 2 and "aspect ratio" in bad.stderr
+    rc, _, err = cli("export", runs["edge_lite"], "--out", tmp_path / "b3", "--size", "90x20")
+    assert rc == 2 and "aspect ratio" in err
 
 
 @pytest.mark.slow
@@ -116,10 +160,10 @@ def test_eval_cli_reports_metrics(runs, tmp_path):
     assert rep["total_accuracy_tree"] == pytest.approx(diag_tree / cm[2:].sum())
     assert len(rep["thin_recall"]["recall"]) == 4 and set(rep["boundary_f1"]) == set(rep["recall"])
     assert json.loads((runs["rgb"] / "eval.json").read_text())["confusion"] == rep["confusion"]
-    p = arborseg("eval", runs["rgb"])
-    assert "total accuracy" in p.stdout and "| accuracy (recall) |" in p.stdout
-    p = arborseg("eval", tmp_path)
-    assert p.returncode == 2 and "config.toml" in p.stderr
+    _, out, _ = cli("eval", runs["rgb"])
+    assert "total accuracy" in out and "| accuracy (recall) |" in out
+    rc, _, err = cli("eval", tmp_path)
+    assert rc == 2 and "config.toml" in err
 
 
 @pytest.mark.slow
@@ -138,9 +182,9 @@ def test_experiment_smoke_writes_markdown_and_json(tmp_path):
     assert f"{total_w:.3f}" in row
     # a report of what is trained so far trains nothing and lists the rest
     before = sorted(d.name for d in (out / "runs").iterdir())
-    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
-                 "--finished-only", "--no-progress", "--match=-c6-", timeout=600)
-    assert p.returncode == 0, p.stderr[-2000:]
+    rc, _, err = cli("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
+                     "--finished-only", "--no-progress", "--match=-c6-")
+    assert rc == 0, err[-2000:]
     assert sorted(d.name for d in (out / "runs").iterdir()) == before
     body = json.loads((out / "results.json").read_text())
     assert [r["run"] for r in body["runs"]] == ["table2-rgb-sync-c6-w", "table2-rgb-sync-c6-nw"]
@@ -152,20 +196,20 @@ def test_experiment_smoke_writes_markdown_and_json(tmp_path):
     assert doc["report"]["total_accuracy_tree"] == body["runs"][0]["metrics"]["total_accuracy_tree"]
     doc["report"]["total_accuracy_tree"] = 0.123456
     cache.write_text(json.dumps(doc))
-    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
-                 "--finished-only", "--no-progress", "--match=rgb-sync-c6-w$", timeout=600)
+    cli("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
+        "--finished-only", "--no-progress", "--match=rgb-sync-c6-w$")
     assert json.loads((out / "results.json").read_text())["runs"][0]["metrics"]["total_accuracy_tree"] == 0.123456
     model = cache.parent / "model.pt"
     os.utime(model, ns=(model.stat().st_atime_ns, model.stat().st_mtime_ns + 10**9))  # "retrained"
-    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
-                 "--finished-only", "--no-progress", "--match=rgb-sync-c6-w$", timeout=600)
+    cli("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", out,
+        "--finished-only", "--no-progress", "--match=rgb-sync-c6-w$")
     again = json.loads((out / "results.json").read_text())["runs"][0]["metrics"]["total_accuracy_tree"]
     assert again == body["runs"][0]["metrics"]["total_accuracy_tree"]
-    p = arborseg("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", tmp_path / "none",
-                 "--finished-only")
-    assert p.returncode == 2 and "none of the 28 cells" in p.stderr
-    p = arborseg("train", "experiment", "table9", "--data", "toy", "--out", out)
-    assert p.returncode == 2 and "table2, table3 or species" in p.stderr
+    rc, _, err = cli("train", "experiment", "table2", "--scale", "smoke", "--data", "toy", "--out", tmp_path / "none",
+                     "--finished-only")
+    assert rc == 2 and "none of the 28 cells" in err
+    rc, _, err = cli("train", "experiment", "table9", "--data", "toy", "--out", out)
+    assert rc == 2 and "table2, table3 or species" in err
 
 
 def test_species_grid_combinations():
@@ -210,11 +254,12 @@ def test_help_does_not_import_torch():
 
 
 @pytest.mark.slow
-def test_fp16_weight_storage_halves_the_file_and_keeps_the_labels(runs, tmp_path):
-    full, half = tmp_path / "fp32", tmp_path / "fp16"
-    for out, extra in ((full, []), (half, ["--fp16-weights"])):
-        p = arborseg("export", runs["edge_lite"], "--out", out, *extra, timeout=300)
-        assert p.returncode == 0, p.stderr[-2000:]
+def test_fp16_weight_storage_halves_the_file_and_keeps_the_labels(runs, exported, tmp_path):
+    rc, err, full = exported("edge_lite")
+    assert rc == 0, err[-2000:]
+    half = tmp_path / "fp16"
+    rc, _, err = cli("export", runs["edge_lite"], "--out", half, "--fp16-weights")
+    assert rc == 0, err[-2000:]
     a, b = (full / "model.onnx").stat().st_size, (half / "model.onnx").stat().st_size
     assert b < 0.6 * a
     meta = json.loads((half / "model.json").read_text())
@@ -256,27 +301,27 @@ def test_int8_bundle_is_smaller_agrees_with_fp32_and_evaluates_in_onnxruntime(ru
     sess, providers = create_session(bundle / "model.onnx", None, 1)
     assert providers[-1] == "CPUExecutionProvider" and [i.name for i in sess.get_inputs()] == ["rgb", "depth"]
     # eval --onnx scores the exported INT8 network with the same data and metrics as model.pt
-    a = arborseg("eval", runs["edge_lite"], "--json", "--out", tmp_path / "t.json", timeout=300)
-    b = arborseg("eval", runs["edge_lite"], "--json", "--onnx", bundle / "model.onnx", "--out", tmp_path / "o.json",
-                 timeout=300)
-    assert a.returncode == 0 and b.returncode == 0, b.stderr[-2000:]
-    ra, rb = json.loads(a.stdout), json.loads(b.stdout)
+    a_rc, a_out, _ = cli("eval", runs["edge_lite"], "--json", "--out", tmp_path / "t.json")
+    b_rc, b_out, b_err = cli("eval", runs["edge_lite"], "--json", "--onnx", bundle / "model.onnx", "--out",
+                             tmp_path / "o.json")
+    assert a_rc == 0 and b_rc == 0, b_err[-2000:]
+    ra, rb = json.loads(a_out), json.loads(b_out)
     assert rb["model"].endswith("model.onnx") and ra["model"] == "model.pt"
     assert np.asarray(rb["confusion"]).sum() == np.asarray(ra["confusion"]).sum()
     assert abs(rb["pixel_accuracy"] - ra["pixel_accuracy"]) <= 1 - q["label_agreement_with_fp32"] + 0.02
     # --bundle scores the bundle's network and writes the report into its model.json
-    c = arborseg("eval", runs["edge_lite"], "--bundle", bundle, "--json", "--out", tmp_path / "b.json", timeout=300)
-    assert c.returncode == 0, c.stderr[-2000:]
+    rc, _, err = cli("eval", runs["edge_lite"], "--bundle", bundle, "--json", "--out", tmp_path / "b.json")
+    assert rc == 0, err[-2000:]
     ev = json.loads((bundle / "model.json").read_text())["evaluation"]
     assert ev["confusion"] == rb["confusion"] and ev["total_accuracy_tree"] == rb["total_accuracy_tree"]
     assert "--bundle" in ev["command"] and json.loads((bundle / "model.json").read_text())["precision"] == "int8"
-    bad = arborseg("eval", runs["edge_lite"], "--onnx", tmp_path / "missing.onnx")
-    assert bad.returncode == 2 and "missing.onnx: file not found" in bad.stderr
-    bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "x", "--precision", "int8", "--fp16-weights")
-    assert bad.returncode == 2 and "--fp16-weights" in bad.stderr
-    bad = arborseg("export", runs["edge_lite"], "--out", tmp_path / "y", "--precision", "int8", "--max-int8-drop",
-                   "-1", timeout=300)  # no quantization can gain accuracy beyond 100 %: the guard must fire
-    assert bad.returncode == 2 and "int8: quantization costs" in bad.stderr
+    rc, _, err = cli("eval", runs["edge_lite"], "--onnx", tmp_path / "missing.onnx")
+    assert rc == 2 and "missing.onnx: file not found" in err
+    rc, _, err = cli("export", runs["edge_lite"], "--out", tmp_path / "x", "--precision", "int8", "--fp16-weights")
+    assert rc == 2 and "--fp16-weights" in err
+    # no quantization can gain accuracy beyond 100 %: the guard must fire
+    rc, _, err = cli("export", runs["edge_lite"], "--out", tmp_path / "y", "--precision", "int8", "--max-int8-drop", "-1")
+    assert rc == 2 and "int8: quantization costs" in err
 
 
 @pytest.mark.slow
@@ -286,9 +331,8 @@ def test_int8_export_keeps_the_fine_head_float32(runs, tmp_path):
     import onnx
 
     bundle = tmp_path / "fine-int8"
-    p = arborseg("export", runs["edge_lite_fine"], "--out", bundle, "--precision", "int8", "--max-int8-drop", "1",
-                 timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
+    rc, _, err = cli("export", runs["edge_lite_fine"], "--out", bundle, "--precision", "int8", "--max-int8-drop", "1")
+    assert rc == 0, err[-2000:]
     g = onnx.load(str(bundle / "model.onnx")).graph
     producer = {o: n for n in g.node for o in n.output}
 

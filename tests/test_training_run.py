@@ -11,27 +11,18 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import ROOT, arborseg  # noqa: E402
+from conftest import ROOT, arborseg, toy_run_dict  # noqa: E402
 from training import config as config_mod  # noqa: E402
 from training.config import to_toml  # noqa: E402
 from training.data import SplitConfig, index_frames, split  # noqa: E402
-from training.toydata import make_toy_dataset  # noqa: E402
 from training.train import Trainer, param_groups  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory):
-    return make_toy_dataset(tmp_path_factory.mktemp("toy") / "data", species=2, instances=2, frames=3)
+RUN_DEFAULTS = {"run": {"seed": 3}, "schedule": {"epochs": 1, "max_steps_per_epoch": 2, "val_frames": 2}}
 
 
 def cfg_dict(root, out, name, **sections):
-    d = {"run": {"name": name, "out": str(out), "seed": 3, "threads": 1},
-         "data": {"root": str(root), "width": 45, "height": 37},
-         "model": {"arch": "rgb_hha", "width_mult": 0.125, "pretrained": False},
-         "schedule": {"mode": "sync", "epochs": 1, "batch_size": 2, "max_steps_per_epoch": 2, "val_frames": 2}}
-    for k, v in sections.items():
-        d.setdefault(k, {}).update(v)
-    return d
+    return toy_run_dict(root, out, name, RUN_DEFAULTS, **sections)
 
 
 def make(d):

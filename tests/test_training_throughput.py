@@ -9,6 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from conftest import toy_run_dict  # noqa: E402
 from training import config as config_mod  # noqa: E402
 from training import train as train_mod  # noqa: E402
 from training.augment import VOID, AugmentConfig, augment  # noqa: E402
@@ -19,20 +20,12 @@ from training.toydata import make_toy_dataset  # noqa: E402
 from training.train import Trainer  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory):
-    return make_toy_dataset(tmp_path_factory.mktemp("toy") / "data", species=2, instances=2, frames=3)
+# whole epochs: the toy's 6 training frames in batches of 2 are 3 batches an epoch
+RUN_DEFAULTS = {"run": {"seed": 5}, "schedule": {"epochs": 2, "val_frames": 1}}
 
 
 def cfg_dict(root, out, name, **sections):
-    # 6 training frames in batches of 2: 3 batches an epoch
-    d = {"run": {"name": name, "out": str(out), "seed": 5, "threads": 1},
-         "data": {"root": str(root), "width": 45, "height": 37},
-         "model": {"arch": "rgb_hha", "width_mult": 0.125, "pretrained": False},
-         "schedule": {"mode": "sync", "epochs": 2, "batch_size": 2, "val_frames": 1}}
-    for k, v in sections.items():
-        d.setdefault(k, {}).update(v)
-    return config_mod.from_dict(d, "test")
+    return config_mod.from_dict(toy_run_dict(root, out, name, RUN_DEFAULTS, **sections), "test")
 
 
 class Stopped(Exception):

@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .augment import AugmentConfig
 from .data import SplitConfig
 from .depth_encoding import CHANNELS, ENCODERS, NOISES
+from .model_spec import ARCHS, LATE_FUSION, ModelSpec
 
 
 @dataclass
@@ -59,25 +61,34 @@ class DataSection:
     cache: str = ""
 
 
-@dataclass
-class ModelSection:
-    arch: str = "edge_lite"
-    width_mult: float = 1.0
-    pretrained: bool = True
-    #: edge_lite only: the depth branch reads its input average-pooled by this factor (1 = off;
-    #: 2 = a quarter of its compute, see training.models.efficientnet_lite.Lite0Features)
-    depth_pool: int = 1
-    #: edge_lite only: refine the fused stride-4 output to the input's resolution (the stride-2
-    #: encoder features and the image as skips; training.models.nets.FineRefinement)
-    fine_head: bool = False
-    #: late fusion: the fusion conv's kernel, 3 (the paper's) or 1 (a sixth of the edge model's compute less)
-    fusion_kernel: int = 3
-    #: edge_lite with fine_head: the RGB branch reads the image at this scale (1.0, or 0.5 for a
-    #: quarter of its compute; the full-resolution head keeps the detail)
-    rgb_scale: float = 1.0
-    #: a model.pt or a checkpoint whose tensors start the fused (async) or full (sync) model,
-    #: e.g. to fine-tune a finished run with a fine head; tensors the file lacks start fresh
-    init_from: str = ""
+#: ModelSpec's fields that a run derives rather than reads from [model]: num_classes from
+#: data.num_classes, depth_channels from the depth encoding
+SPEC_FROM_RUN = ("num_classes", "depth_channels")
+
+
+def _model_spec(section, num_classes: int, depth_channels: int) -> ModelSpec:
+    """The network a [model] section describes, for a run of these classes and depth channels."""
+    return ModelSpec(num_classes=num_classes, depth_channels=depth_channels,
+                     **{f.name: getattr(section, f.name) for f in dataclasses.fields(ModelSpec)
+                        if f.name not in SPEC_FROM_RUN})
+
+
+def _model_section() -> type:
+    """[model] as a dataclass derived from ModelSpec, where its keys are typed and documented:
+    the spec's fields less SPEC_FROM_RUN, arch with a default, then init_from, which says where
+    the weights start rather than what the network is."""
+    hints = typing.get_type_hints(ModelSpec)
+    defaults = {"arch": "edge_lite"}
+    keys = [(f.name, hints[f.name], field(default=defaults.get(f.name, f.default)))
+            for f in dataclasses.fields(ModelSpec) if f.name not in SPEC_FROM_RUN]
+    # a model.pt or a checkpoint whose tensors start the fused (async) or full (sync) model,
+    # e.g. to fine-tune a finished run with a fine head; tensors the file lacks start fresh
+    keys.append(("init_from", str, field(default="")))
+    return dataclasses.make_dataclass("ModelSection", keys, namespace={
+        "__module__": __name__, "__doc__": _model_section.__doc__, "spec": _model_spec})
+
+
+ModelSection = _model_section()
 
 
 @dataclass
@@ -131,9 +142,11 @@ class TrainConfig:
     def depth_channels(self) -> int:
         return CHANNELS[self.depth_encoding] if self.depth_encoding else 0
 
-    def validate(self) -> None:
-        from .models import ARCHS, LATE_FUSION
+    @property
+    def model_spec(self) -> ModelSpec:
+        return self.model.spec(self.data.num_classes, self.depth_channels)
 
+    def validate(self) -> None:
         if not self.data.root:
             raise ValueError("data.root: missing: the dataset folder (a recording or a folder of recordings)")
         if self.schedule.lr_drop_epoch < 0 or not 0 < self.schedule.lr_drop_factor <= 1:

@@ -101,12 +101,6 @@ def memory_format(cfg: TrainConfig, device: torch.device) -> torch.memory_format
     return torch.channels_last if name == "channels_last" else torch.contiguous_format
 
 
-def spec_of(cfg: TrainConfig) -> models.ModelSpec:
-    return models.ModelSpec(cfg.model.arch, cfg.data.num_classes, cfg.depth_channels, cfg.model.width_mult,
-                            cfg.model.pretrained, cfg.model.depth_pool, cfg.model.fine_head,
-                            cfg.model.fusion_kernel, cfg.model.rgb_scale)
-
-
 def phases_of(cfg: TrainConfig) -> list[tuple[str, int]]:
     s = cfg.schedule
     if s.mode == "sync":
@@ -135,19 +129,12 @@ def count_pixels(refs, readers, num_classes: int) -> PixelCounter:
     return pc
 
 
-class Trainer:
-    def __init__(self, cfg: TrainConfig, run_dir: str | Path | None = None, encoder=None, noise=None,
-                 eval_noise=None, progress: bool = True) -> None:
+class TrainingData:
+    """The frames of a run and how a sample is made of them: the recordings, the train/test
+    split, the depth encoding and noise, the depth cache and the input normalisation."""
+
+    def __init__(self, cfg: TrainConfig, encoder=None, noise=None, eval_noise=None) -> None:
         self.cfg = cfg
-        self.run_dir = Path(run_dir or Path(cfg.run.out) / cfg.run.name)
-        self.dist = init_distributed("cuda" if cfg.run.device == "cuda" or (
-            cfg.run.device == "auto" and torch.cuda.is_available()) else "cpu")
-        self.device = pick_device(cfg.run.device, self.dist)
-        self.memory_format = memory_format(cfg, self.device)
-        if cfg.run.threads:
-            torch.set_num_threads(cfg.run.threads)
-        self.spec = spec_of(cfg)
-        self.table = class_table(cfg.data.num_classes)
         self.norm = models.input_normalisation(cfg.model.arch)
         enc_name = cfg.depth_encoding
         self.encoder = encoder if encoder is not None else (depth_encoder(enc_name) if enc_name else None)
@@ -166,6 +153,28 @@ class Trainer:
         if self.depth_cache is not None and self.noise is not None:
             log.info("data.cache: data.noise = %s draws new noise per sample, so training encodes its depth "
                      "afresh; validation reads the cache", cfg.data.noise)
+
+    def dataset(self, refs, train: bool) -> SegDataset:
+        return SegDataset(refs, self.readers, self.sample_cfg, self.encoder,
+                          self.noise if train else self.eval_noise, self.norm,
+                          self.cfg.augment if train else None, self.cfg.run.seed, self.depth_cache)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_dir: str | Path | None = None, encoder=None, noise=None,
+                 eval_noise=None, progress: bool = True) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir or Path(cfg.run.out) / cfg.run.name)
+        self.dist = init_distributed("cuda" if cfg.run.device == "cuda" or (
+            cfg.run.device == "auto" and torch.cuda.is_available()) else "cpu")
+        self.device = pick_device(cfg.run.device, self.dist)
+        self.memory_format = memory_format(cfg, self.device)
+        if cfg.run.threads:
+            torch.set_num_threads(cfg.run.threads)
+        self.spec = cfg.model_spec
+        self.table = class_table(cfg.data.num_classes)
+        self.data = TrainingData(cfg, encoder, noise, eval_noise)
+        self.train_refs, self.test_refs = self.data.train_refs, self.data.test_refs
         self.progress = progress and self.dist.main
         self.history: list[dict] = []
         self.ddp_checksums: dict[str, list[float]] = {}
@@ -194,7 +203,7 @@ class Trainer:
         if path.exists():
             w = json.loads(path.read_text())["weights"]
         else:
-            pc = count_pixels(self.train_refs, self.readers, self.cfg.data.num_classes)
+            pc = count_pixels(self.train_refs, self.data.readers, self.cfg.data.num_classes)
             w = median_frequency_weights(pc.class_pixels, pc.image_pixels).tolist()
             if self.dist.main:
                 _atomic_json(path, {"classes": list(self.table.names), "weights": w,
@@ -202,30 +211,21 @@ class Trainer:
                                     "image_pixels": pc.image_pixels.tolist()})
         return torch.tensor(w, dtype=torch.float32, device=self.device)
 
+    def ckpt(self, phase: str, kind: str) -> Path:
+        return self.run_dir / "checkpoints" / f"{phase}-{kind}.pt"
+
+    def save_model(self, model, report: dict | None) -> None:
+        meta = model_meta(self.cfg, self.spec, self.table, self.data, report)
+        _atomic_torch(self.run_dir / "model.pt", {"meta": meta, "model": model.state_dict()})
+
     # -- data ----------------------------------------------------------------------------
     def dataset(self, refs, train: bool) -> SegDataset:
-        return SegDataset(refs, self.readers, self.sample_cfg, self.encoder,
-                          self.noise if train else self.eval_noise, self.norm,
-                          self.cfg.augment if train else None, self.cfg.run.seed, self.depth_cache)
+        return self.data.dataset(refs, train)
 
     def loader(self, ds: SegDataset, phase: str, epoch: int, skip_batches: int = 0):
         """The epoch's batches in their seeded order, the first ``skip_batches`` left out
         (resuming inside an epoch) without loading them."""
-        from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
-
-        seed = self.cfg.run.seed * 1000 + PHASE_SEED[phase]
-        ds.set_epoch(epoch)
-        bs = self.cfg.schedule.batch_size
-        kw = {"num_workers": self.cfg.schedule.num_workers, "pin_memory": self.device.type == "cuda"}
-        if self.dist.world > 1:
-            sampler = DistributedSampler(ds, self.dist.world, self.dist.rank, shuffle=True, seed=seed)
-            sampler.set_epoch(epoch)
-            return DataLoader(ds, bs, sampler=SkipSampler(sampler, skip_batches * bs), **kw)
-        g = torch.Generator().manual_seed(seed * 100_003 + epoch)
-        # the loader draws its worker seed from g, then the sampler its permutation: the same
-        # draws in the same order as DataLoader(shuffle=True, generator=g)
-        return DataLoader(ds, bs, sampler=SkipSampler(RandomSampler(ds, generator=g), skip_batches * bs),
-                          generator=g, **kw)
+        return epoch_loader(ds, self.cfg, self.dist, self.device, phase, epoch, skip_batches)
 
     # -- phases --------------------------------------------------------------------------
     def new_model(self, phase: str, done: dict):
@@ -246,9 +246,6 @@ class Trainer:
                      f" ({', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''})" if fresh else "")
         return model
 
-    def ckpt(self, phase: str, kind: str) -> Path:
-        return self.run_dir / "checkpoints" / f"{phase}-{kind}.pt"
-
     def run(self) -> dict:
         self.prepare_run_dir()
         weights = self.class_weights()
@@ -257,7 +254,7 @@ class Trainer:
         for phase, epochs in phases_of(self.cfg):
             model = self.start_model(phase, done)
             final = self.ckpt(phase, "final")
-            if final.exists() and self.phase_complete(phase, epochs):
+            if final.exists() and phase_complete(phase, self.ckpt(phase, "last"), final, epochs):
                 model.load_state_dict(torch.load(final, map_location="cpu", weights_only=True)["model"])
                 done[phase] = model
                 continue
@@ -271,23 +268,6 @@ class Trainer:
         self.barrier()
         return {"run_dir": str(self.run_dir), "final": final_report}
 
-    def phase_complete(self, phase: str, epochs: int) -> bool:
-        """A finished phase is trained further when the config now asks for more epochs than it has."""
-        last = self.ckpt(phase, "last")
-        if not last.exists():
-            return True
-        done_epochs = int(torch.load(last, map_location="cpu", weights_only=True)["epoch"]) + 1
-        if done_epochs < epochs:
-            log.info("phase %s has %d of %d epochs: training it further", phase, done_epochs, epochs)
-            return False
-        # An extension stopped before its end leaves the shorter phase's final behind: the
-        # final must hold the last epoch's weights, else it is written again from the last.
-        final = self.ckpt(phase, "final")
-        held = torch.load(final, map_location="cpu", weights_only=True).get("epochs")
-        if held is not None:
-            return int(held) == done_epochs
-        return final.stat().st_mtime >= last.stat().st_mtime  # finals written before "epochs" was kept
-
     def barrier(self) -> None:
         if self.dist.world > 1:
             import torch.distributed as dist
@@ -297,73 +277,36 @@ class Trainer:
     def train_phase(self, phase: str, model, epochs: int, weights):
         model.to(self.device)
         model.to(memory_format=self.memory_format)
-        groups = param_groups(phase, model, self.cfg)
-        s = self.cfg.schedule
-        opt = torch.optim.SGD([{k: v for k, v in g.items()} for g in groups], lr=s.lr, momentum=s.momentum,
-                              weight_decay=s.weight_decay)
+        opt = phase_optimizer(phase, model, self.cfg)
         base_lr = [g["lr"] for g in opt.param_groups]
-        start, position = 0, None
         last = self.ckpt(phase, "last")
-        if last.exists():
-            state = torch.load(last, map_location="cpu", weights_only=True)
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["optimizer"])
-            start = int(state["epoch"]) + 1
-            position = state.get("position")
-            set_rng_state(state.get("rng"))
-            if position:
-                log.info("resuming phase %s in epoch %d after batch %d", phase, start, position["batches"])
-            else:
-                log.info("resuming phase %s after epoch %d", phase, start - 1)
-        net = model
-        if self.dist.world > 1:
-            from torch.nn.parallel import DistributedDataParallel as DDP
-
-            net = DDP(model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
-        if self.cfg.run.compile:
-            net = torch.compile(net)
+        start, position = resume_phase(phase, last, model, opt)
+        net = training_wrapper(model, self.cfg, self.dist, self.device)
         ds = self.dataset(self.train_refs, train=True)
         for epoch in range(start, epochs):
-            # from the config, not the checkpoint: a resumed run may change the schedule
-            drop = s.lr_drop_factor if s.lr_drop_epoch and epoch >= s.lr_drop_epoch else 1.0
-            for g, lr in zip(opt.param_groups, base_lr):
-                g["lr"] = lr * drop
+            set_epoch_rates(opt, base_lr, self.cfg.schedule, epoch)
             pos = self.train_epoch(net, opt, ds, phase, epoch, epochs, weights, model,
                                    position if position and position["epoch"] == epoch else None)
             position = None
-            record = {"phase": phase, "epoch": epoch, "train_loss": pos["loss_sum"] / pos["steps"] if pos["steps"]
-                      else None, "steps": pos["steps"], "samples": pos["samples"],
-                      "lr": {g.get("name", str(i)): g["lr"] for i, g in enumerate(opt.param_groups)},
-                      "seconds": round(pos["seconds"], 3), "throughput": throughput(pos, self.dist.world)}
+            record = epoch_record(phase, epoch, pos, opt, self.dist.world)
             if self.dist.main:
                 t0 = time.monotonic()
                 record["val"] = self.validate(model, phase, epoch)
                 record["val_seconds"] = round(time.monotonic() - t0, 3)
-                self.log_epoch(record, epochs)
-                state = {"phase": phase, "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                         "rng": rng_state()}
-                _atomic_torch(last, state)
+                log_epoch(record, epochs)
+                _atomic_torch(last, {"phase": phase, "epoch": epoch, "model": model.state_dict(),
+                                     "optimizer": opt.state_dict(), "rng": rng_state()})
                 self.history = [h for h in self.history if (h["phase"], h["epoch"]) != (phase, epoch)] + [record]
                 self.write_metrics()
             self.barrier()
         if self.dist.world > 1:
-            self.ddp_checksums[phase] = self.gather_checksums(model)
+            self.ddp_checksums[phase] = gather_checksums(model, self.device, self.dist.world)
         if self.dist.main:
             _atomic_torch(self.ckpt(phase, "final"), {"phase": phase, "model": model.state_dict(),
                                                       "epochs": max(start, epochs)})
             self.write_metrics({"ddp_param_checksums": self.ddp_checksums} if self.ddp_checksums else None)
         self.barrier()
         return model.cpu()
-
-    def gather_checksums(self, model) -> list[float]:
-        """Every rank's parameter checksum: DDP keeps the replicas identical, so they must agree."""
-        import torch.distributed as dist
-
-        local = torch.tensor([float(sum(p.detach().double().sum() for p in model.parameters()))],
-                             dtype=torch.float64, device=self.device)
-        out = [torch.zeros_like(local) for _ in range(self.dist.world)]
-        dist.all_gather(out, local)
-        return [float(t.item()) for t in out]
 
     def train_epoch(self, net, opt, ds, phase, epoch, epochs, weights, model=None, resume: dict | None = None):
         """One epoch, or its rest from ``resume`` (a checkpoint's position); returns the
@@ -373,56 +316,30 @@ class Trainer:
             for m in net.modules():
                 if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                     m.eval()
-        pos = self.start_position(epoch, resume)
-        total, steps, seen = pos["loss_sum"], pos["steps"], pos["samples"]
+        pos = epoch_start(epoch, resume, self.cfg.schedule.batch_size, self.dist.world)
         dl = self.loader(ds, phase, epoch, skip_batches=pos["batches"])
         full = pos["batches"] + len(dl)
         limit = self.cfg.schedule.max_steps_per_epoch
-        n = min(len(dl), max(0, limit - steps)) if limit else len(dl)
+        n = min(len(dl), max(0, limit - pos["steps"])) if limit else len(dl)
         bar = Progress(n, label=f"{phase} {epoch + 1}/{epochs}", unit="batches", enabled=self.progress,
                        min_interval_s=1.0, leave=False)
         clock = EpochClock(pos)
-        memory = self.memory_format
         for batch in dl:
-            if limit and steps >= limit:
+            if limit and pos["steps"] >= limit:
                 break
             clock.batch_ready()
             pos["batches"] += 1
-            labels = batch["labels"].to(self.device)
-            if not (labels != 255).any():
-                clock.step_done()
-                self.checkpoint_if_due(net if model is None else model, opt, phase, pos, clock, full, limit)
-                continue  # an all-void batch has no loss (0/0)
-            logits = net(batch["rgb"].to(self.device, memory_format=memory),
-                         batch["depth"].to(self.device, memory_format=memory))
-            loss = F.cross_entropy(logits, labels, weight=weights, ignore_index=255)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach())
-            steps += 1
-            seen += labels.shape[0]
-            bar.set_postfix(loss=f"{total / steps:.3f}")
-            bar.update(1)
+            loss, samples = train_step(net, opt, batch, weights, self.device, self.memory_format)
+            if loss is not None:  # an all-void batch has no loss (0/0) and no step
+                pos.update(loss_sum=pos["loss_sum"] + loss, steps=pos["steps"] + 1,
+                           samples=pos["samples"] + samples)
+                bar.set_postfix(loss=f"{pos['loss_sum'] / pos['steps']:.3f}")
+                bar.update(1)
             clock.step_done()
-            pos.update(loss_sum=total, steps=steps, samples=seen)
             self.checkpoint_if_due(net if model is None else model, opt, phase, pos, clock, full, limit)
         bar.close()
         clock.store(pos)
         return pos
-
-    def start_position(self, epoch: int, resume: dict | None) -> dict:
-        bs, world = self.cfg.schedule.batch_size, self.dist.world
-        if resume is None:
-            return {"epoch": epoch, "batches": 0, "steps": 0, "loss_sum": 0.0, "samples": 0, "seconds": 0.0,
-                    "data_s": 0.0, "compute_s": 0.0, "checkpoint_s": 0.0, "sessions": 1, "batch_size": bs,
-                    "world": world}
-        if (resume["batch_size"], resume["world"]) != (bs, world):
-            raise ValueError(f"resume: the checkpoint stopped inside epoch {epoch} with schedule.batch_size "
-                             f"{resume['batch_size']} on {resume['world']} process(es), this run has {bs} on {world}: "
-                             f"the rest of the epoch would be other batches. Resume with the same batch size and "
-                             f"process count (change them at an epoch's end)")
-        return dict(resume, sessions=int(resume["sessions"]) + 1)
 
     def checkpoint_if_due(self, model, opt, phase: str, pos: dict, clock: EpochClock, full: int, limit: int) -> None:
         """A checkpoint inside the epoch, holding the position after the batch just done, when
@@ -436,10 +353,8 @@ class Trainer:
         if not (by_batches or by_time):
             return
         clock.store(pos)
-        # under a DDP or torch.compile wrapper: the checkpoint holds the plain model's keys
-        while hasattr(model, "_orig_mod") or hasattr(model, "module"):
-            model = getattr(model, "_orig_mod", None) or model.module
-        _atomic_torch(self.ckpt(phase, "last"), {"phase": phase, "epoch": pos["epoch"] - 1, "model": model.state_dict(),
+        _atomic_torch(self.ckpt(phase, "last"), {"phase": phase, "epoch": pos["epoch"] - 1,
+                                                 "model": unwrapped(model).state_dict(),
                                                  "optimizer": opt.state_dict(), "position": dict(pos),
                                                  "rng": rng_state()})
         clock.checkpointed()
@@ -447,69 +362,218 @@ class Trainer:
         log.info("checkpoint: %s epoch %d, batch %d of %d (%.2f frames/s so far)", phase, pos["epoch"] + 1,
                  pos["batches"], full, tp["frames_per_s"] or 0.0)
 
-    def log_epoch(self, record: dict, epochs: int) -> None:
-        tp, val = record["throughput"], record.get("val") or {}
-        loss = record["train_loss"]
-        log.info("%s epoch %d/%d: %d frames in %.0f s, %.2f frames/s (data %.0f%% of the time), loss %s, "
-                 "validation total %s in %.0f s", record["phase"], record["epoch"] + 1, epochs, record["samples"],
-                 record["seconds"], tp["frames_per_s"] or 0.0, 100 * (tp["data_share"] or 0.0),
-                 "-" if loss is None else f"{loss:.4f}",
-                 "-" if val.get("total_accuracy_tree") is None else f"{val['total_accuracy_tree']:.3f}",
-                 record.get("val_seconds", 0.0))
-
     # -- validation ------------------------------------------------------------------------
-    @torch.no_grad()
-    def predict(self, model, batch) -> np.ndarray:
-        model.eval()
-        memory = self.memory_format
-        logits = model(batch["rgb"].to(self.device, memory_format=memory),
-                       batch["depth"].to(self.device, memory_format=memory))
-        return logits.argmax(1).cpu().numpy().astype(np.uint8)
-
     def validate(self, model, phase: str, epoch: int, save: bool = True, refs=None) -> dict | None:
-        from torch.utils.data import DataLoader
-
         refs = self.test_refs if refs is None else refs
         if self.cfg.schedule.val_frames:
             refs = refs[: self.cfg.schedule.val_frames]
         if not refs:
             return None
         model.to(self.device)
-        ev = Evaluator(list(self.table.names))
-        train_species = {r.species for r in self.train_refs}
-        ds = self.dataset(refs, train=False)
-        for batch in DataLoader(ds, self.cfg.schedule.batch_size, shuffle=False):
-            pred = self.predict(model, batch)
-            for k, i in enumerate(batch["index"].tolist()):
-                group = "in_species" if refs[i].species in train_species else "out_of_species"
-                ev.add(batch["labels"][k].numpy().astype(np.uint8), pred[k], group)
-        rep = ev.report()
+        rep = evaluate_frames(model, self.dataset(refs, train=False), refs, {r.species for r in self.train_refs},
+                              self.table.names, self.cfg.schedule.batch_size, self.device, self.memory_format)
         if save and self.dist.main:
             _atomic_json(self.run_dir / "confusion" / f"{phase}-e{epoch:03d}.json",
                          {"phase": phase, "epoch": epoch, "classes": list(self.table.names),
                           "confusion": rep["confusion"]})
         return rep
 
-    def save_model(self, model, report: dict | None) -> None:
-        enc = self.cfg.depth_encoding
-        meta = {
-            "spec": vars(self.spec),
-            "inputs": list(self.spec.inputs),
-            "classes": self.table.to_dict(),
-            "normalisation": self.norm,
-            "train_size": [self.cfg.data.width, self.cfg.data.height],
-            "depth_encoding": {"name": enc or None, "channels": self.cfg.depth_channels,
-                               "ranges": encoder_ranges(enc) if enc else None},
-            "noise": self.cfg.data.noise,
-            "schedule": self.cfg.schedule.mode,
-            "weighting": self.cfg.schedule.weighting,
-            "training_data": {"root": str(self.cfg.data.root), "train": summarize_refs(self.train_refs),
-                              "test": summarize_refs(self.test_refs)},
-            "metrics": _brief(report),
-            "source_commit": source_commit(),
-            "run": self.cfg.run.name,
-        }
-        _atomic_torch(self.run_dir / "model.pt", {"meta": meta, "model": model.state_dict()})
+
+# -- the parts of a phase --------------------------------------------------------------------
+def phase_complete(phase: str, last: Path, final: Path, epochs: int) -> bool:
+    """Whether a phase with a final checkpoint is done: a finished phase is trained further when
+    the config now asks for more epochs than it has."""
+    if not last.exists():
+        return True
+    done_epochs = int(torch.load(last, map_location="cpu", weights_only=True)["epoch"]) + 1
+    if done_epochs < epochs:
+        log.info("phase %s has %d of %d epochs: training it further", phase, done_epochs, epochs)
+        return False
+    # An extension stopped before its end leaves the shorter phase's final behind: the
+    # final must hold the last epoch's weights, else it is written again from the last.
+    held = torch.load(final, map_location="cpu", weights_only=True).get("epochs")
+    if held is not None:
+        return int(held) == done_epochs
+    return final.stat().st_mtime >= last.stat().st_mtime  # finals written before "epochs" was kept
+
+
+def phase_optimizer(phase: str, model, cfg: TrainConfig) -> torch.optim.SGD:
+    s = cfg.schedule
+    groups = param_groups(phase, model, cfg)
+    return torch.optim.SGD([{k: v for k, v in g.items()} for g in groups], lr=s.lr, momentum=s.momentum,
+                           weight_decay=s.weight_decay)
+
+
+def resume_phase(phase: str, last: Path, model, opt) -> tuple[int, dict | None]:
+    """Load the phase's last checkpoint, when there is one, into ``model``, ``opt`` and torch's
+    generators; returns the first epoch to train and the position inside it (None: from its start)."""
+    if not last.exists():
+        return 0, None
+    state = torch.load(last, map_location="cpu", weights_only=True)
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    start = int(state["epoch"]) + 1
+    position = state.get("position")
+    set_rng_state(state.get("rng"))
+    if position:
+        log.info("resuming phase %s in epoch %d after batch %d", phase, start, position["batches"])
+    else:
+        log.info("resuming phase %s after epoch %d", phase, start - 1)
+    return start, position
+
+
+def training_wrapper(model, cfg: TrainConfig, d: Dist, device: torch.device):
+    """What the epoch loop calls: the model, under DDP with several processes and under
+    torch.compile with run.compile."""
+    net = model
+    if d.world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if cfg.run.compile:
+        net = torch.compile(net)
+    return net
+
+
+def unwrapped(model):
+    """The plain model under a DDP or torch.compile wrapper, whose keys a checkpoint holds."""
+    while hasattr(model, "_orig_mod") or hasattr(model, "module"):
+        model = getattr(model, "_orig_mod", None) or model.module
+    return model
+
+
+def set_epoch_rates(opt, base_lr: list[float], s, epoch: int) -> None:
+    """The step decay of schedule ``s`` at ``epoch``, from the config rather than the checkpoint:
+    a resumed run may change the schedule."""
+    drop = s.lr_drop_factor if s.lr_drop_epoch and epoch >= s.lr_drop_epoch else 1.0
+    for g, lr in zip(opt.param_groups, base_lr):
+        g["lr"] = lr * drop
+
+
+def epoch_loader(ds: SegDataset, cfg: TrainConfig, d: Dist, device: torch.device, phase: str, epoch: int,
+                 skip_batches: int = 0):
+    """An epoch's batches in their seeded order, the first ``skip_batches`` left out without loading them."""
+    from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+
+    seed = cfg.run.seed * 1000 + PHASE_SEED[phase]
+    ds.set_epoch(epoch)
+    bs = cfg.schedule.batch_size
+    kw = {"num_workers": cfg.schedule.num_workers, "pin_memory": device.type == "cuda"}
+    if d.world > 1:
+        sampler = DistributedSampler(ds, d.world, d.rank, shuffle=True, seed=seed)
+        sampler.set_epoch(epoch)
+        return DataLoader(ds, bs, sampler=SkipSampler(sampler, skip_batches * bs), **kw)
+    g = torch.Generator().manual_seed(seed * 100_003 + epoch)
+    # the loader draws its worker seed from g, then the sampler its permutation: the same
+    # draws in the same order as DataLoader(shuffle=True, generator=g)
+    return DataLoader(ds, bs, sampler=SkipSampler(RandomSampler(ds, generator=g), skip_batches * bs),
+                      generator=g, **kw)
+
+
+def epoch_start(epoch: int, resume: dict | None, batch_size: int, world: int) -> dict:
+    """The position an epoch's loop starts from: its beginning, or a checkpoint's ``resume``
+    (which must have been made with the same batch size and process count)."""
+    if resume is None:
+        return {"epoch": epoch, "batches": 0, "steps": 0, "loss_sum": 0.0, "samples": 0, "seconds": 0.0,
+                "data_s": 0.0, "compute_s": 0.0, "checkpoint_s": 0.0, "sessions": 1, "batch_size": batch_size,
+                "world": world}
+    if (resume["batch_size"], resume["world"]) != (batch_size, world):
+        raise ValueError(f"resume: the checkpoint stopped inside epoch {epoch} with schedule.batch_size "
+                         f"{resume['batch_size']} on {resume['world']} process(es), this run has {batch_size} on "
+                         f"{world}: the rest of the epoch would be other batches. Resume with the same batch size "
+                         f"and process count (change them at an epoch's end)")
+    return dict(resume, sessions=int(resume["sessions"]) + 1)
+
+
+def train_step(net, opt, batch, weights, device: torch.device, memory: torch.memory_format
+               ) -> tuple[float | None, int]:
+    """One optimiser step on ``batch``: its loss and number of samples; (None, 0) and no step
+    for a batch whose labels are all void."""
+    labels = batch["labels"].to(device)
+    if not (labels != 255).any():
+        return None, 0
+    logits = net(batch["rgb"].to(device, memory_format=memory), batch["depth"].to(device, memory_format=memory))
+    loss = F.cross_entropy(logits, labels, weight=weights, ignore_index=255)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return float(loss.detach()), labels.shape[0]
+
+
+def epoch_record(phase: str, epoch: int, pos: dict, opt, world: int) -> dict:
+    """An epoch's entry in metrics.json, before validation."""
+    return {"phase": phase, "epoch": epoch,
+            "train_loss": pos["loss_sum"] / pos["steps"] if pos["steps"] else None,
+            "steps": pos["steps"], "samples": pos["samples"],
+            "lr": {g.get("name", str(i)): g["lr"] for i, g in enumerate(opt.param_groups)},
+            "seconds": round(pos["seconds"], 3), "throughput": throughput(pos, world)}
+
+
+def log_epoch(record: dict, epochs: int) -> None:
+    tp, val = record["throughput"], record.get("val") or {}
+    loss = record["train_loss"]
+    log.info("%s epoch %d/%d: %d frames in %.0f s, %.2f frames/s (data %.0f%% of the time), loss %s, "
+             "validation total %s in %.0f s", record["phase"], record["epoch"] + 1, epochs, record["samples"],
+             record["seconds"], tp["frames_per_s"] or 0.0, 100 * (tp["data_share"] or 0.0),
+             "-" if loss is None else f"{loss:.4f}",
+             "-" if val.get("total_accuracy_tree") is None else f"{val['total_accuracy_tree']:.3f}",
+             record.get("val_seconds", 0.0))
+
+
+def gather_checksums(model, device: torch.device, world: int) -> list[float]:
+    """Every rank's parameter checksum: DDP keeps the replicas identical, so they must agree."""
+    import torch.distributed as dist
+
+    local = torch.tensor([float(sum(p.detach().double().sum() for p in model.parameters()))],
+                         dtype=torch.float64, device=device)
+    out = [torch.zeros_like(local) for _ in range(world)]
+    dist.all_gather(out, local)
+    return [float(t.item()) for t in out]
+
+
+# -- validation and the final model ----------------------------------------------------------
+@torch.no_grad()
+def predict(model, batch, device: torch.device, memory: torch.memory_format) -> np.ndarray:
+    model.eval()
+    logits = model(batch["rgb"].to(device, memory_format=memory), batch["depth"].to(device, memory_format=memory))
+    return logits.argmax(1).cpu().numpy().astype(np.uint8)
+
+
+def evaluate_frames(model, ds: SegDataset, refs, train_species: set[str], class_names, batch_size: int,
+                    device: torch.device, memory: torch.memory_format) -> dict:
+    """The evaluation report of ``model`` on the frames ``refs`` (dataset ``ds``), their species
+    grouped into those trained on and the rest."""
+    from torch.utils.data import DataLoader
+
+    ev = Evaluator(list(class_names))
+    for batch in DataLoader(ds, batch_size, shuffle=False):
+        pred = predict(model, batch, device, memory)
+        for k, i in enumerate(batch["index"].tolist()):
+            group = "in_species" if refs[i].species in train_species else "out_of_species"
+            ev.add(batch["labels"][k].numpy().astype(np.uint8), pred[k], group)
+    return ev.report()
+
+
+def model_meta(cfg: TrainConfig, spec: models.ModelSpec, table, data: TrainingData, report: dict | None) -> dict:
+    """What model.pt holds besides the weights: everything export needs."""
+    enc = cfg.depth_encoding
+    return {
+        "spec": vars(spec),
+        "inputs": list(spec.inputs),
+        "classes": table.to_dict(),
+        "normalisation": data.norm,
+        "train_size": [cfg.data.width, cfg.data.height],
+        "depth_encoding": {"name": enc or None, "channels": cfg.depth_channels,
+                           "ranges": encoder_ranges(enc) if enc else None},
+        "noise": cfg.data.noise,
+        "schedule": cfg.schedule.mode,
+        "weighting": cfg.schedule.weighting,
+        "training_data": {"root": str(cfg.data.root), "train": summarize_refs(data.train_refs),
+                          "test": summarize_refs(data.test_refs)},
+        "metrics": _brief(report),
+        "source_commit": source_commit(),
+        "run": cfg.run.name,
+    }
 
 
 def _brief(rep: dict | None) -> dict | None:

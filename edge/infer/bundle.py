@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from ..classes import ClassTable, table_from_dict
+from ..readfile import read_bytes
 
 BUNDLE_FORMAT = "arborseg-model-bundle"
 BUNDLE_VERSION = 1
@@ -104,14 +105,10 @@ def bundle_folder(path: str | Path) -> Path:
 def read_model_json(folder: str | Path) -> dict[str, Any]:
     """The parsed model.json of a bundle folder, as it stands (not yet validated)."""
     mj = Path(folder) / "model.json"
+    data = read_bytes(mj, BundleError, missing="missing file (a bundle holds model.onnx and model.json)",
+                      directory="is a directory; model.json must be a file")
     try:
-        meta = json.loads(mj.read_text())
-    except FileNotFoundError:
-        raise BundleError(f"{mj}: missing file (a bundle holds model.onnx and model.json)") from None
-    except IsADirectoryError:
-        raise BundleError(f"{mj}: is a directory; model.json must be a file") from None
-    except OSError as exc:
-        raise BundleError(f"{mj}: cannot read it ({exc.strerror or exc})") from None
+        meta = json.loads(data)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise BundleError(f"{mj}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):

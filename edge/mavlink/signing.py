@@ -16,6 +16,8 @@ import os
 import stat
 from pathlib import Path
 
+from ..readfile import read_bytes
+
 KEY_BYTES = 32
 
 
@@ -25,12 +27,8 @@ class KeyFileError(ValueError):
 
 def load_key(path: str | os.PathLike) -> bytes:
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise KeyFileError(f"{p}: signing key file not found") from None
-    except OSError as exc:
-        raise KeyFileError(f"{p}: cannot read the signing key file ({exc.strerror})") from None
+    data = read_bytes(p, KeyFileError, missing="signing key file not found",
+                      directory="is a directory, not a signing key file", what="the signing key file")
     if len(data) == KEY_BYTES:
         return data
     try:

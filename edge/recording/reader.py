@@ -15,6 +15,7 @@ import numpy as np
 
 from ..classes import SIX, VOID, ClassTable, table_from_dict
 from ..frame import Frame, FrameError, Intrinsics
+from ..readfile import read_bytes
 from .codec import RecordingError, png16_to_depth, read_png
 from .writer import FORMAT
 
@@ -46,10 +47,9 @@ class RecordingReader:
         meta_path = self.path / "meta.json"
         if not self.path.is_dir():
             raise RecordingError(f"{self.path}: not a directory")
+        data = read_bytes(meta_path, RecordingError, missing=f"missing file (is {self.path} a recording?)")
         try:
-            self.meta = json.loads(meta_path.read_text())
-        except FileNotFoundError:
-            raise RecordingError(f"{meta_path}: missing file (is {self.path} a recording?)") from None
+            self.meta = json.loads(data.decode())
         except json.JSONDecodeError as exc:
             raise RecordingError(f"{meta_path}: not JSON ({exc.msg} at line {exc.lineno})") from None
         except UnicodeDecodeError as exc:
@@ -86,10 +86,7 @@ class RecordingReader:
 
     def _load_index(self) -> list[dict]:
         index = self.path / "frames.jsonl"
-        try:
-            data = index.read_bytes()
-        except FileNotFoundError:
-            raise RecordingError(f"{index}: missing file") from None
+        data = read_bytes(index, RecordingError)
         lines = data.split(b"\n")
         # A last line without newline is a write cut short by a crash: not an error.
         if lines and lines[-1] != b"":
@@ -199,10 +196,7 @@ TUM_DEPTH_SCALE = 5000.0
 
 
 def _read_list(path: Path) -> list[tuple[float, str]]:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise RecordingError(f"{path}: missing file (a TUM sequence has rgb.txt and depth.txt)") from None
+    text = read_bytes(path, RecordingError, missing="missing file (a TUM sequence has rgb.txt and depth.txt)").decode()
     out = []
     for no, line in enumerate(text.splitlines(), 1):
         line = line.strip()

@@ -1,0 +1,65 @@
+"""What a network is: its architecture and the options that shape it (ModelSpec), without torch,
+so that a training config can read and check its [model] section before torch is imported.
+training.models builds the network of a spec; training.config derives [model] from it."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ARCHS = ("rgb", "rgbd_early", "rgb_hha", "rgb_ha", "edge_lite")
+LATE_FUSION = ("rgb_hha", "rgb_ha", "edge_lite")
+# depth channels each architecture expects when the config does not say (HHA 3, HA 2)
+DEFAULT_DEPTH_CHANNELS = {"rgb": 0, "rgbd_early": 1, "rgb_hha": 3, "rgb_ha": 2, "edge_lite": 3}
+
+
+@dataclass
+class ModelSpec:
+    #: one of ARCHS (the table in training.models)
+    arch: str
+    #: 6, or 4 (the classes merged, edge.classes.six_to_four); a training run takes it from data.num_classes
+    num_classes: int
+    #: channels of the depth input (0 for rgb); a training run takes them from its depth encoding
+    depth_channels: int
+    #: SegNet width multiplier (1.0 = VGG16 widths; smaller for CPU-scale experiments)
+    width_mult: float = 1.0
+    #: load ImageNet weights into the RGB encoder where offline weights exist (edge_lite only;
+    #: no VGG weights are available offline, so SegNet starts from scratch)
+    pretrained: bool = True
+    #: edge_lite only: the depth branch reads its input average-pooled by this factor (1 = off;
+    #: 2 = a quarter of its compute, see training.models.efficientnet_lite.Lite0Features)
+    depth_pool: int = 1
+    #: edge_lite only: refine the fused stride-4 output to the input's resolution (FineLateFusion:
+    #: the stride-2 encoder features and the image as skips; training.models.nets.FineRefinement)
+    fine_head: bool = False
+    #: late fusion: the fusion conv's kernel, 3 (the paper's) or 1 (a sixth of the edge model's compute less)
+    fusion_kernel: int = 3
+    #: edge_lite with fine_head: the RGB branch reads the image at this scale (1.0, or 0.5 for a
+    #: quarter of its compute; the full-resolution head keeps the detail)
+    rgb_scale: float = 1.0
+
+    def validate(self) -> None:
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch: unknown architecture {self.arch!r}; choose one of {', '.join(ARCHS)}")
+        if self.num_classes < 2:
+            raise ValueError(f"num_classes: expected >= 2, got {self.num_classes}")
+        if self.arch != "rgb" and self.depth_channels < 1:
+            raise ValueError(f"depth_channels: {self.arch} needs a depth input (>= 1 channel)")
+        if self.depth_pool != 1 and self.arch != "edge_lite":
+            raise ValueError(f"depth_pool: only edge_lite's depth branch can be pooled, not {self.arch}'s")
+        if self.fine_head and self.arch != "edge_lite":
+            raise ValueError(f"fine_head: only edge_lite has a stride-4 output to refine, not {self.arch}")
+        if self.fusion_kernel not in (1, 3):
+            raise ValueError(f"fusion_kernel: expected 1 or 3, got {self.fusion_kernel}")
+        if self.fusion_kernel != 3 and self.arch not in LATE_FUSION:
+            raise ValueError(f"fusion_kernel: {self.arch} has no fusion conv")
+        if self.rgb_scale != 1.0 and not (self.arch == "edge_lite" and self.fine_head and self.rgb_scale == 0.5):
+            raise ValueError(f"rgb_scale: only 0.5, and only for edge_lite with fine_head (its full-resolution "
+                             f"head restores the detail), got {self.rgb_scale} for {self.arch}"
+                             f"{'' if self.fine_head else ' without fine_head'}")
+        if self.arch == "rgb_ha" and self.depth_channels != 2:
+            raise ValueError(f"depth_channels: rgb_ha reads the 2-channel HA encoding, got {self.depth_channels}")
+        if self.arch == "rgb_hha" and self.depth_channels != 3:
+            raise ValueError(f"depth_channels: rgb_hha reads the 3-channel HHA encoding, got {self.depth_channels}")
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        return ("rgb",) if self.arch == "rgb" else ("rgb", "depth")
