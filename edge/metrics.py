@@ -102,7 +102,10 @@ class GraphMetrics:
         self.stages: dict[str, StageMetrics] = {}
         self.edges: dict[str, object] = {}  # name -> Mailbox (drops read live)
         self.e2e_ns: collections.deque[int] = collections.deque(maxlen=WINDOW)  # capture -> end of stage chain
+        # the streaming clock: the runner restarts it once every stage is open, so fps and
+        # elapsed_s count streaming time, not the seconds spent loading models and warming up
         self.started_ns = time.monotonic_ns()
+        self.open_s: float | None = None
         self.finished_ns: int | None = None
         self.frames_out = 0
 
@@ -138,6 +141,12 @@ class GraphMetrics:
     def drops(self) -> int:
         return sum(getattr(mb, "drops", 0) for mb in self.edges.values())
 
+    def start_streaming(self) -> None:
+        """Every stage is open: what came before is open_s, the streaming clock starts now."""
+        now = time.monotonic_ns()
+        self.open_s = (now - self.started_ns) / 1e9
+        self.started_ns = now
+
     def elapsed_s(self) -> float:
         end = self.finished_ns or time.monotonic_ns()
         return (end - self.started_ns) / 1e9
@@ -172,6 +181,7 @@ class GraphMetrics:
             out = {
                 "frames": self.frames_out,
                 "elapsed_s": el,
+                "open_s": self.open_s,
                 "fps": self.frames_out / el if el > 0 else None,
                 "drops": sum(e["drops"] for e in edges.values()),
                 # why: each is a 'latest' edge that let a newer frame replace an older one
@@ -232,7 +242,8 @@ def format_table(summary: dict) -> str:
     if "tree_accuracy" in q:
         lines.append(f"accuracy vs ground truth (tree pixels, excluding ground and sky): {q['tree_accuracy']:.3f}")
     lines.append(
-        f"total: {summary['frames']} frames in {summary['elapsed_s']:.2f} s = {f(summary['fps'], '{:.1f}')} fps, "
+        f"total: {summary['frames']} frames in {summary['elapsed_s']:.2f} s = {f(summary['fps'], '{:.1f}')} fps"
+        + (f" (after {summary['open_s']:.2f} s opening the stages), " if summary.get("open_s") is not None else ", ") +
         f"capture->chain end p50 {f(summary['latency_p50_ms'])} ms p99 {f(summary['latency_p99_ms'])} ms, "
         f"drops {format_drops(summary)}"
     )

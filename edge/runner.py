@@ -153,6 +153,7 @@ class GraphRunner:
     def run(self, on_tick: Callable[[GraphMetrics], None] | None = None, tick_s: float = 0.5) -> dict:
         """Run to the end of the stream (or a stop); return the metrics summary."""
         self._open_all()
+        self.metrics.start_streaming()
         try:
             if self.opt.mode == "sequential":
                 self._run_sequential(on_tick, tick_s)

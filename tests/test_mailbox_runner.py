@@ -295,3 +295,24 @@ def test_runner_shows_where_the_slowest_frames_waited(frame_factory):
     # the live status line's summary leaves it out (it costs ms per sink over a full window)
     light = runner.metrics.summary(anatomy=False)["stages"]["out"]
     assert "latency_anatomy" not in light and light["e2e_p99_ms"] == s["stages"]["out"]["e2e_p99_ms"]
+
+
+class SlowToOpen(Slow):
+    def open(self, ctx):
+        time.sleep(self.s)
+
+    def process(self, f):
+        return f
+
+
+@pytest.mark.parametrize("mode", ["sequential", "threaded"])
+def test_fps_counts_streaming_time_not_the_time_to_open(frame_factory, mode):
+    """A stage that takes 0.6 s to open (a model loading, a warm-up) is open_s, not part of the
+    streaming time that elapsed_s and fps are computed over."""
+    frames = [frame_factory(i) for i in range(5)]
+    g = Graph(("src", ListSource(frames)), [("loading", SlowToOpen(0.6))], [("out", Collect())])
+    s = GraphRunner(g, GraphOptions(mode=mode)).run()
+    assert s["frames"] == 5
+    assert s["open_s"] >= 0.6
+    assert s["elapsed_s"] < 0.6, s["elapsed_s"]
+    assert s["fps"] > 5 / 0.6

@@ -1,0 +1,87 @@
+"""Replay pacing (edge.pacing.ReplayPacer): a paced replay delivers frames as a camera would.
+
+The assertions are lower bounds on the time between frames: a sleep never ends early, so they hold
+on a loaded machine too (a slow machine only makes the intervals longer).
+"""
+import threading
+import time
+
+import numpy as np
+
+from edge.pacing import GAP_PERIOD_S, ReplayPacer
+from edge.recording import RecordingReader
+from edge.stage import StageContext
+from tests.conftest import ROOT
+
+DEMO = ROOT / "data" / "demo"
+STEP_NS = 20_000_000
+
+
+def _pacer(speed=1.0, counts=None):
+    counts = {} if counts is None else counts
+    return ReplayPacer(speed, 1.0, lambda k, n=1: counts.__setitem__(k, counts.get(k, 0) + n), threading.Event())
+
+
+def _released(pacer, passes, frames_per_pass):
+    """Host times (s) at which each frame's wait returned, passes over stamps STEP_NS apart."""
+    out = []
+    for _ in range(passes):
+        pacer.restart()
+        for k in range(frames_per_pass):
+            pacer.wait(10**9 + k * STEP_NS)
+            out.append(time.monotonic())
+    return np.array(out)
+
+
+def test_the_frame_period_is_the_recordings_mean_step_over_speed():
+    p = _pacer()
+    assert p.period_ns() == int(GAP_PERIOD_S * 1e9)  # no step seen yet
+    _released(p, 1, 4)
+    assert p.period_ns() == STEP_NS
+    q = _pacer(speed=2.0)
+    _released(q, 1, 3)
+    assert q.period_ns() == STEP_NS // 2
+
+
+def test_a_new_pass_is_due_one_frame_period_after_the_last_frame():
+    counts = {}
+    t = _released(_pacer(counts=counts), passes=3, frames_per_pass=4)
+    steps = np.diff(t)
+    # every interval, the two wraps (after frames 4 and 8) included, is at least a frame period
+    # (less a millisecond of timer rounding); a pass restarted at once would give ~0 at the wraps
+    assert steps.min() >= STEP_NS / 1e9 - 1e-3, steps
+    assert t[-1] - t[0] >= 11 * STEP_NS / 1e9 - 1e-3
+    assert counts == {}  # a new pass is not a timestamp gap
+
+
+def test_a_jump_in_the_stamps_is_replaced_by_one_frame_period_and_counted():
+    counts = {}
+    p = _pacer(counts=counts)
+    times = []
+    for stamp in (0, STEP_NS, 2 * STEP_NS, 10**15, 10**15 + STEP_NS):
+        p.wait(stamp)
+        times.append(time.monotonic())
+    steps = np.diff(times)
+    assert counts == {"timestamp_gaps": 1}
+    assert steps.min() >= STEP_NS / 1e9 - 1e-3 and steps.max() < 1.0, steps
+
+
+def test_a_looped_realtime_replay_keeps_its_rate_across_the_wrap():
+    from edge.stages.recorded import RecordedConfig, RecordedSource
+
+    n = len(RecordingReader(DEMO))
+    speed = 4.0  # a 48-frame pass of the 30 Hz recording in 0.4 s
+    s = RecordedSource(RecordedConfig(path=str(DEMO), loop=True, rate="realtime", speed=speed))
+    s.open(StageContext(name="recorded"))
+    for _ in range(n):  # the first pass decodes every frame and may fall behind
+        s.read()
+    times = []
+    for _ in range(n + 6):  # the second pass from memory, then the wrap into the third
+        s.read()
+        times.append(time.monotonic())
+    s.close()
+    period = 1 / 30 / speed
+    wrap = times[n] - times[n - 1]
+    assert wrap >= 0.8 * period, f"first frame of the third pass {wrap * 1e3:.2f} ms after the last of the second"
+    # no more frames than the recorded rate allows: n + 5 intervals of a period each
+    assert times[-1] - times[0] >= (n + 5) * period * 0.95
