@@ -155,7 +155,10 @@ def test_eval_cli_reports_metrics(runs, tmp_path):
     rep = json.loads(p.stdout)
     cm = np.asarray(rep["confusion"])
     assert cm.shape == (6, 6) and cm.sum() == rep["images"] * 45 * 37 and rep["images"] == 6
-    assert set(rep["groups"]) == {"in_species"}
+    species = {g for g in rep["groups"] if g.startswith("species:")}
+    assert set(rep["groups"]) - species == {"in_species"} and species
+    # every frame counts once in its species' group: the species' pixels add up to the whole
+    assert sum(rep["groups"][g]["pixels"] for g in species) == cm.sum() == rep["groups"]["in_species"]["pixels"]
     diag_tree = cm[2:, 2:].trace()
     assert rep["total_accuracy_tree"] == pytest.approx(diag_tree / cm[2:].sum())
     assert len(rep["thin_recall"]["recall"]) == 4 and set(rep["boundary_f1"]) == set(rep["recall"])
@@ -238,7 +241,9 @@ def test_species_experiment_reports_in_and_out_of_species(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     run = json.loads((out / "results.json").read_text())["runs"][0]
     assert run["key"]["k"] == 1 and len(run["key"]["combo"]) == 1
-    assert set(run["groups"]) == {"in_species", "out_of_species"}  # 1 of the 3 toy species trained on
+    # 1 of the 3 toy species trained on; each toy species has its own group too
+    assert set(run["groups"]) == {"in_species", "out_of_species", "species:species0", "species:species1",
+                                  "species:species2"}
     assert "| rgb_hha-a | 4 | 1 |" in (out / "results.md").read_text()
 
 

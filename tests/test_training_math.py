@@ -101,6 +101,58 @@ def test_evaluator_groups_and_report():
     assert np.asarray(r["confusion"]).sum() == 8 and r["images"] == 2
 
 
+def test_a_frame_counts_once_overall_and_once_in_each_of_its_groups():
+    ev = Evaluator(["ground", "sky", "trunk", "branch", "twig", "leaf"])
+    gt = np.array([[0, 2], [3, 5]], np.uint8)
+    ev.add(gt, np.array([[0, 3], [3, 5]], np.uint8), ("in_species", "species:oak"))  # trunk called branch
+    ev.add(gt, gt, ("in_species", "species:elm"))
+    r = ev.report()
+    assert r["images"] == 2 and np.asarray(r["confusion"]).sum() == 8
+    assert r["groups"]["in_species"]["pixels"] == 8
+    assert r["groups"]["species:oak"]["total_accuracy_tree"] == pytest.approx(2 / 3)
+    assert r["groups"]["species:elm"]["total_accuracy_tree"] == 1.0
+    # 4 classes read off the same predictions: trunk and branch are both wood, so oak is exact there
+    assert r["groups"]["species:oak"]["merged_4class_total"] == 1.0
+
+
+def test_the_loso_grid_leaves_each_species_out_once_beside_one_model_of_all():
+    from pathlib import Path
+
+    from training.experiments import SCALES, grid
+
+    species = ["elm", "oak", "yew"]
+    runs = grid("loso", "cpu", "DATA", Path("OUT"), species=species)
+    assert [r["run"]["name"] for r in runs] == ["loso-rgb_hha-c6-all", "loso-rgb_hha-c6-without-elm",
+                                                "loso-rgb_hha-c6-without-oak", "loso-rgb_hha-c6-without-yew"]
+    assert [r["split"]["train_species"] for r in runs] == [species, ["oak", "yew"], ["elm", "yew"], ["elm", "oak"]]
+    assert {r["split"]["train_frames_total"] for r in runs} == {SCALES["cpu"]["species_train_frames"]}
+    assert all(r["data"]["num_classes"] == 6 and r["schedule"]["mode"] == "async" for r in runs)
+    with pytest.raises(ValueError, match="at least 3"):
+        grid("loso", "cpu", "DATA", Path("OUT"), species=["elm", "oak"])
+
+
+def test_the_loso_table_sets_each_left_out_species_beside_its_trained_figures():
+    from training.experiments import loso_rows
+
+    def run(left_out, totals):
+        return {"key": {"left_out": left_out},
+                "groups": {f"species:{s}": {"total_accuracy_tree": v, "merged_4class_total": v + 0.05}
+                           for s, v in totals.items()}}
+
+    runs = [run(None, {"elm": 0.80, "oak": 0.70, "yew": 0.60}),
+            run("elm", {"elm": 0.75, "oak": 0.72, "yew": 0.62}),
+            run("oak", {"elm": 0.82, "oak": 0.64, "yew": 0.58}),
+            run("yew", {"elm": 0.78, "oak": 0.68, "yew": 0.57})]
+    rows = loso_rows(runs)
+    elm = next(r for r in rows if r.startswith("| elm |"))
+    # trained on all: 0.80; kept by the models without oak and without yew: (0.82 + 0.78) / 2; left out 0.75
+    assert elm == "| elm | 0.800 (0.850) | 0.800 (0.850) | 0.750 (0.800) | -5.0 (-5.0) |"
+    mean = rows[-1]
+    assert mean.startswith("| **mean of 3** |")
+    # left out: (0.75 + 0.64 + 0.57) / 3 = 0.653 against (0.80 + 0.70 + 0.60) / 3 = 0.700
+    assert "| 0.653 (0.703) | -4.7 (-4.7) |" in mean
+
+
 def test_augment_is_deterministic_and_keeps_alignment():
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (20, 24, 3), dtype=np.uint8)

@@ -39,10 +39,11 @@ def _fail(msg: str) -> int:
 def register_train(sub) -> None:
     p = sub.add_parser("train", help="train a model from a TOML config, or run an experiment grid",
                        description="arborseg train CONFIG.toml [--resume]   |   "
-                                   "arborseg train experiment table2|table3|species --scale smoke|cpu|paper --data DIR",
+                                   "arborseg train experiment table2|table3|species|loso --scale smoke|cpu|paper --data DIR",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", help="run config (TOML), or the word 'experiment'")
-    p.add_argument("experiment", nargs="?", help="with 'experiment': table2, table3 or species")
+    p.add_argument("experiment", nargs="?", help="with 'experiment': table2, table3, species or loso "
+                                                   "(leave one species out)")
     p.add_argument("--resume", action="store_true", help="continue an existing run directory from its checkpoints")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config key (repeatable), e.g. --set schedule.epochs=3")
@@ -102,7 +103,7 @@ def _train(args) -> int:
 
 def _experiment(args) -> int:
     if not args.experiment:
-        return _fail("train experiment: name the experiment: table2, table3 or species")
+        return _fail("train experiment: name the experiment: table2, table3, species or loso")
     from .experiments import SCALES, run_experiment
 
     if args.scale not in SCALES:

@@ -73,8 +73,9 @@ def evaluate(run_dir: str | Path, data: str | None = None, which: str = "test", 
         for batch in track(DataLoader(ds, batch_size), label="eval", unit="batches", enabled=progress):
             pred = predict(batch["rgb"], batch["depth"]).astype(np.uint8)
             for k, i in enumerate(batch["index"].tolist()):
-                group = "in_species" if chosen[i].species in train_species else "out_of_species"
-                ev.add(batch["labels"][k].numpy().astype(np.uint8), pred[k], group)
+                sp = chosen[i].species
+                groups = ("in_species" if sp in train_species else "out_of_species", f"species:{sp}")
+                ev.add(batch["labels"][k].numpy().astype(np.uint8), pred[k], groups)
     rep = ev.report()
     rep.update({"run": meta["run"], "data": str(data or cfg.data.root), "split": which, "noise": noise_name,
                 "model": str(onnx) if onnx is not None else "model.pt"})

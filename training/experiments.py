@@ -1,4 +1,6 @@
-"""The paper's experiments as run grids: table2, table3 and species (Fig. 5).
+"""The paper's experiments as run grids: table2, table3 and species (Fig. 5), and loso
+(leave one species out: each species tested by a model trained on the other five, beside a
+model trained on all six with the same number of frames).
 
 Each grid is a list of run configs; every run is an ordinary training run in
 OUT/runs/NAME (resumable: a finished run is not trained again), evaluated on its test
@@ -24,6 +26,9 @@ TABLE2_ROWS = (("RGB", "rgb", "sync"), ("RGB-D", "rgbd_early", "sync"), ("RGB-HH
                ("RGB-HA", "rgb_ha", "sync"), ("RGB-HHA-a", "rgb_hha", "async"), ("RGB-HA-a", "rgb_ha", "async"))
 EDGE_ROW = ("Edge-Lite-a (ours)", "edge_lite", "async")
 TABLE3_ROWS = (("RGB-HHA", "rgb_hha", "sync"), ("RGB-HHA-a", "rgb_hha", "async"))
+#: leave-one-species-out: the paper's HHA net, asynchronous, on the six classes the edge model predicts
+LOSO_NET = ("rgb_hha", 6)
+EXPERIMENTS = ("table2", "table3", "species", "loso")
 
 SCALES = {
     "smoke": {"data": {"width": 48, "height": 40}, "model": {"width_mult": 0.125},
@@ -67,8 +72,8 @@ def _run_cfg(name: str, arch: str, mode: str, classes: int, weighting: str, scal
 def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, species: list[str] | None = None,
          noise: str = "kinect") -> list[dict]:
     """The run configs of an experiment (each with an extra '_key' describing its cell)."""
-    if name not in ("table2", "table3", "species"):
-        raise ValueError(f"experiment: unknown {name!r}; choose table2, table3 or species")
+    if name not in EXPERIMENTS:
+        raise ValueError(f"experiment: unknown {name!r}; choose {', '.join(EXPERIMENTS)}")
     if scale_name not in SCALES:
         raise ValueError(f"--scale: unknown {scale_name!r}; choose one of {', '.join(SCALES)}")
     scale = SCALES[scale_name]
@@ -87,7 +92,18 @@ def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, specie
                 {"row": row, "classes": classes, "weighted": weighting != "none"})
         return runs
     if not species:
-        raise ValueError("experiment species: the dataset names no species")
+        raise ValueError(f"experiment {name}: the dataset names no species")
+    if name == "loso":
+        if len(species) < 3:
+            raise ValueError(f"experiment loso: the dataset holds {len(species)} species; it needs at least 3")
+        arch, classes = LOSO_NET
+        for left_out in [None] + list(species):
+            trained = [x for x in species if x != left_out]
+            rn = f"loso-{arch}-c{classes}-" + ("all" if left_out is None else f"without-{left_out}")
+            add(_run_cfg(rn, arch, "async", classes, "none", scale, data, out, seed,
+                         {"split": {"train_species": trained, "train_frames_total": scale["species_train_frames"]}}),
+                {"arch": arch, "classes": classes, "left_out": left_out})
+        return runs
     rng = random.Random(seed)
     # the paper's two best: RGB-HHA-a for 4 classes, RGB-HA-a for 6 classes
     for arch, classes in (("rgb_hha", 4), ("rgb_ha", 6)):
@@ -151,7 +167,7 @@ def run_experiment(name: str, scale_name: str, data: str, out: str | Path, seed:
         rep = _evaluate_once(run_dir, evaluate)
         results.append({"key": key, "run": cfg.run.name, "metrics": {
             k: rep[k] for k in ("recall", "iou", "miou", "total_accuracy_tree", "pixel_accuracy", "images")},
-            "groups": {g: {"total_accuracy_tree": s["total_accuracy_tree"], "miou": s["miou"]}
+            "groups": {g: {k: s[k] for k in ("total_accuracy_tree", "miou", "merged_4class_total") if k in s}
                        for g, s in rep["groups"].items()}})
         # rewritten after every cell, so a long grid that is stopped still leaves its finished cells
         body = {"experiment": name, "scale": scale_name, "match": match, "scale_settings": SCALES[scale_name],
@@ -228,6 +244,8 @@ def markdown(body: dict) -> str:
                 rows.append(f"| {row} | " + " | ".join(cells) + " |")
             rows.append("")
         return "\n".join(head + ["Class accuracy (recall); total excludes ground and sky.", ""] + rows)
+    if name == "loso":
+        return "\n".join(head + loso_rows(body["runs"]))
     rows = ["| network | classes | k species | in-species acc (mean ± std) | out-of-species acc (mean ± std) | runs |",
             "|---|---|---|---|---|---|"]
     import numpy as np
@@ -245,4 +263,43 @@ def markdown(body: dict) -> str:
     return "\n".join(head + rows)
 
 
-__all__ = ["SCALES", "grid", "run_experiment", "markdown", "CHANNELS"]
+def loso_rows(runs: list[dict]) -> list[str]:
+    """Per species: its total accuracy when trained on (the all-species model; the mean over the
+    leave-one-out models that keep it) and when left out, 6 classes and 4 (read off the 6); the
+    mean over the species whose cells are all trained."""
+    import numpy as np
+
+    def total(run, sp, key):
+        return (run["groups"].get(f"species:{sp}") or {}).get(key) if run else None
+
+    every = next((r for r in runs if r["key"]["left_out"] is None), None)
+    left = {r["key"]["left_out"]: r for r in runs if r["key"]["left_out"] is not None}
+    rows = ["Total accuracy over the tree classes on each species' test trees (6 classes; 4 classes in brackets, "
+            "read off the same predictions).", "",
+            "| species | trained on all species | trained on, in the models that keep it (mean) | left out | "
+            "left out minus trained on all (points) |", "|---|---|---|---|---|"]
+    means: dict[str, list[float]] = {}
+    fmt = lambda a, b: "–" if a is None else f"{a:.3f} ({b:.3f})" if b is not None else f"{a:.3f}"  # noqa: E731
+    for sp in sorted(left):
+        cells = []
+        for key in ("total_accuracy_tree", "merged_4class_total"):
+            kept = [total(r, sp, key) for s2, r in left.items() if s2 != sp]
+            kept = [v for v in kept if v is not None]
+            cells.append((total(every, sp, key), float(np.mean(kept)) if kept else None, total(left[sp], sp, key)))
+        (a6, k6, l6), (a4, k4, l4) = cells
+        gap = "–" if a6 is None or l6 is None else f"{100 * (l6 - a6):+.1f}" + (
+            f" ({100 * (l4 - a4):+.1f})" if a4 is not None and l4 is not None else "")
+        rows.append(f"| {sp} | {fmt(a6, a4)} | {fmt(k6, k4)} | {fmt(l6, l4)} | {gap} |")
+        for name, v in (("all6", a6), ("all4", a4), ("kept6", k6), ("kept4", k4), ("left6", l6), ("left4", l4)):
+            if a6 is not None and l6 is not None and v is not None:
+                means.setdefault(name, []).append(v)
+    if means.get("left6"):
+        m = {k: float(np.mean(v)) for k, v in means.items()}
+        rows.append(f"| **mean of {len(means['left6'])}** | {fmt(m['all6'], m.get('all4'))} | "
+                    f"{fmt(m.get('kept6'), m.get('kept4'))} | {fmt(m['left6'], m.get('left4'))} | "
+                    f"{100 * (m['left6'] - m['all6']):+.1f}"
+                    + (f" ({100 * (m['left4'] - m['all4']):+.1f})" if "left4" in m and "all4" in m else "") + " |")
+    return rows
+
+
+__all__ = ["SCALES", "EXPERIMENTS", "grid", "run_experiment", "markdown", "loso_rows", "CHANNELS"]

@@ -165,11 +165,13 @@ class Evaluator:
         self.thin_counts = np.zeros((len(THICKNESS_BINS), 2), np.int64)
         self.images = 0
 
-    def add(self, gt: np.ndarray, pred: np.ndarray, group: str | None = None) -> None:
+    def add(self, gt: np.ndarray, pred: np.ndarray, group: str | tuple[str, ...] | list[str] | None = None) -> None:
+        """``group``: the name, or names, of the groups the frame also counts in (its species, whether
+        that species was trained on); the overall figures count it once."""
         cm = confusion(gt, pred, self.k)
         self.cm += cm
-        if group is not None:
-            self.groups[group] = self.groups.get(group, np.zeros_like(cm)) + cm
+        for g in ([group] if isinstance(group, str) else group or ()):
+            self.groups[g] = self.groups.get(g, np.zeros_like(cm)) + cm
         for c in range(self.k):
             f = boundary_f1(gt, pred, c, self.tol)
             if f is not None:
@@ -190,9 +192,14 @@ class Evaluator:
                 "gt_pixels": self.thin_counts[:, 0].tolist(),
                 "recall": [float(h / n) if n else None for n, h in self.thin_counts],
             }
-        out["groups"] = {g: summarize(cm, self.names) for g, cm in sorted(self.groups.items())}
+        six = list(self.names) == SIX_NAMES
+        out["groups"] = {}
+        for g, cm in sorted(self.groups.items()):
+            out["groups"][g] = summarize(cm, self.names)
+            if six:
+                out["groups"][g]["merged_4class_total"] = summarize(merge_to_four(cm), FOUR_NAMES)["total_accuracy_tree"]
         out["confusion"] = self.cm.tolist()
-        if list(self.names) == SIX_NAMES:
+        if six:
             # The paper's 4-class case, read off the 6-class predictions: trunk, branch, twig -> wood.
             out["merged_4class"] = summarize(merge_to_four(self.cm), FOUR_NAMES)
         return out
