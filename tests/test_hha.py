@@ -292,6 +292,31 @@ def test_cli_batch_over_a_recording_and_bad_arguments(tmp_path):
     assert bad.returncode == 2 and "millimetres" in bad.stderr
 
 
+@pytest.mark.parametrize("option", ["--intrinsics", "--ranges"])
+def test_cli_names_the_option_of_a_file_it_cannot_use(tmp_path, option):
+    """A folder, a missing file or JSON of the wrong shape: one line naming the option and the file."""
+    import argparse
+
+    from edge.cli.hha_cmd import UsageError, _intrinsics, _ranges
+
+    def call(path):
+        if option == "--ranges":
+            return _ranges(str(path))
+        return _intrinsics(argparse.Namespace(intrinsics=str(path), pixel_origin=None), 256, 212)
+
+    (tmp_path / "a.json").write_text("[1, 2]")
+    (tmp_path / "b.json").write_bytes(b"\xff\xfe\x00")
+    for path, words in ((tmp_path, "is a directory"), (tmp_path / "c.json", "file not found"),
+                        (tmp_path / "a.json", "expected a JSON object"), (tmp_path / "b.json", "")):
+        with pytest.raises(UsageError) as err:
+            call(path)
+        msg = str(err.value)
+        assert msg.startswith(f"{option} {path}: ") and words in msg and "\n" not in msg, msg
+    p = arborseg("hha", ROOT / "data" / "demo" / "depth" / "000000.png", "--depth-scale", 1000, option, tmp_path,
+                 "--out", tmp_path / "x.png")
+    assert p.returncode == 2 and f"{option} {tmp_path}: is a directory" in p.stderr and "Traceback" not in p.stderr
+
+
 def test_hha_modules_stay_light():
     code = ("import sys, edge.depth.hha, edge.stages.hha, edge.stages.cleanup, edge.cli.hha_cmd; "
             "print(any(m in sys.modules for m in ('torch', 'training', 'sim_sources')))")

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from ..atomic import atomic_write
 from ..progress import Progress
+from ..readfile import read_bytes
 
 
 def register(sub) -> None:
@@ -46,17 +47,23 @@ class UsageError(ValueError):
     pass
 
 
+def _usage(option: str):
+    """A UsageError whose message starts with the option the bad file was given to."""
+    return lambda message: UsageError(f"{option} {message}")
+
+
 def _intrinsics(args, width: int, height: int):
     from ..frame import Intrinsics
 
     if args.intrinsics:
         p = Path(args.intrinsics)
+        data = read_bytes(p, _usage("--intrinsics"), missing="file not found", what="the intrinsics")
         try:
-            d = json.loads(p.read_text())
-        except FileNotFoundError:
-            raise UsageError(f"--intrinsics {p}: file not found") from None
-        except json.JSONDecodeError as exc:
-            raise UsageError(f"--intrinsics {p}: not JSON ({exc.msg})") from None
+            d = json.loads(data)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise UsageError(f"--intrinsics {p}: not JSON ({getattr(exc, 'msg', None) or exc.reason})") from None
+        if not isinstance(d, dict):
+            raise UsageError(f"--intrinsics {p}: expected a JSON object of fx, fy, cx, cy (or of named cameras)")
         if "fx" not in d:  # a file of named cameras: take the one of this image size
             cams = [v for v in d.values() if isinstance(v, dict) and "fx" in v]
             match = [c for c in cams if c.get("width") == width and c.get("height") == height]
@@ -95,10 +102,12 @@ def _ranges(path):
         return None
     from ..depth.hha import HhaRanges
 
+    data = read_bytes(path, _usage("--ranges"), missing="file not found", what="the ranges")
     try:
-        return HhaRanges.from_dict(json.loads(Path(path).read_text()))
-    except FileNotFoundError:
-        raise UsageError(f"--ranges {path}: file not found") from None
+        d = json.loads(data)
+        if not isinstance(d, dict):
+            raise ValueError("expected a JSON object of range keys (depth_min, depth_max, ...)")
+        return HhaRanges.from_dict(d)
     except (ValueError, TypeError) as exc:
         raise UsageError(f"--ranges {path}: {exc}") from None
 
@@ -106,10 +115,7 @@ def _ranges(path):
 def _read16(path: Path, what: str):
     from ..recording.codec import decode_png
 
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise UsageError(f"{path}: {what} file not found") from None
+    data = read_bytes(path, UsageError, missing=f"{what} file not found", what=f"the {what}")
     return decode_png(data, str(path), kind="depth16")
 
 
