@@ -4,9 +4,10 @@ One home for the rule every replaying source follows: the first frame sets the c
 due at (its stamp - the first stamp) / speed after it; a jump longer than ``max_gap_s`` or a step
 back in time (a clock jump, a paused capture) restarts the clock one frame period after the last
 due time and is counted as ``timestamp_gaps``; a new pass over a looped recording restarts it one
-frame period after the last due time too (or now, if the pass fell behind), so the wrap is paced like
-every other frame (a camera never delivers two frames at once); a stop request ends the wait at once. The frame period is the
-mean step between the stamps seen so far (``GAP_PERIOD_S`` before there are any).
+frame period after the last due time too (or now, if the pass fell behind), so the wrap is paced
+like every other frame (a camera never delivers two frames at once); a stop request ends the wait
+at once. The frame period is the mean step between the stamps seen so far (``GAP_PERIOD_S``
+before there are any).
 """
 from __future__ import annotations
 
