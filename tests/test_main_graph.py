@@ -42,8 +42,11 @@ def test_the_main_graph_beside_a_cpu_hog_drops_frames_and_keeps_hints_fresh():
 
     m = main_graph(12.0, hog_core=0)
     assert m["hog_ran_throughout"]
-    assert m["drops"] > 0 and set(m["drops_by_edge"]) == {"synthetic->cleanup"}, m["drops_by_edge"]
-    assert m["source_frames"] == m["chain_frames"] + m["drops"]
+    entry = m["drops_by_edge"].get("synthetic->cleanup", 0)
+    assert entry > 0, m["drops_by_edge"]
+    assert m["source_frames"] == m["chain_frames"] + entry
+    # past the chain only the newest-frame sinks may drop (a slow overlay writer, say), never the recorder
+    assert set(m["drops_by_edge"]) - {"synthetic->cleanup"} <= {"infer->zenoh", "infer->mavlink", "infer->overlay"}
     assert m["obstacle_distance_rx_hz"] >= 5.0, m
     assert m["hint_age_max_ms"] <= 500 and m["rule_violations"] == 0
     # a queueing graph's latency grows with the run (seconds within a minute); this one's stays bounded

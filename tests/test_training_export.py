@@ -212,7 +212,7 @@ def test_experiment_smoke_writes_markdown_and_json(tmp_path):
                      "--finished-only")
     assert rc == 2 and "none of the 28 cells" in err
     rc, _, err = cli("train", "experiment", "table9", "--data", "toy", "--out", out)
-    assert rc == 2 and "table2, table3 or species" in err
+    assert rc == 2 and "choose table2, table3, species, loso" in err
 
 
 def test_species_grid_combinations():
