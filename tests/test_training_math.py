@@ -147,10 +147,12 @@ def test_the_loso_table_sets_each_left_out_species_beside_its_trained_figures():
     elm = next(r for r in rows if r.startswith("| elm |"))
     # trained on all: 0.80; kept by the models without oak and without yew: (0.82 + 0.78) / 2; left out 0.75
     assert elm == "| elm | 0.800 (0.850) | 0.800 (0.850) | 0.750 (0.800) | -5.0 (-5.0) |"
+    oak = next(r for r in rows if r.startswith("| oak |"))
+    assert oak == "| oak | 0.700 (0.750) | 0.700 (0.750) | 0.640 (0.690) | -6.0 (-6.0) |"  # kept: (0.72 + 0.68) / 2
     mean = rows[-1]
     assert mean.startswith("| **mean of 3** |")
-    # left out: (0.75 + 0.64 + 0.57) / 3 = 0.653 against (0.80 + 0.70 + 0.60) / 3 = 0.700
-    assert "| 0.653 (0.703) | -4.7 (-4.7) |" in mean
+    # kept: (0.80 + 0.70 + 0.60) / 3 = 0.700 (yew: (0.62 + 0.58) / 2); left out (0.75 + 0.64 + 0.57) / 3 = 0.653
+    assert "| 0.700 (0.750) | 0.653 (0.703) | -4.7 (-4.7) |" in mean
 
 
 def test_augment_is_deterministic_and_keeps_alignment():

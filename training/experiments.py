@@ -264,8 +264,9 @@ def markdown(body: dict) -> str:
 
 
 def loso_rows(runs: list[dict]) -> list[str]:
-    """Per species: its total accuracy when trained on (the all-species model; the mean over the
-    leave-one-out models that keep it) and when left out, 6 classes and 4 (read off the 6); the
+    """Per species: its total accuracy when trained on (the all-species model, and the mean over the
+    leave-one-out models that keep it: five species and the same frames, like the model that leaves
+    it out) and when left out, 6 classes and 4 (read off the 6); the gap left out minus kept; the
     mean over the species whose cells are all trained."""
     import numpy as np
 
@@ -276,29 +277,32 @@ def loso_rows(runs: list[dict]) -> list[str]:
     left = {r["key"]["left_out"]: r for r in runs if r["key"]["left_out"] is not None}
     rows = ["Total accuracy over the tree classes on each species' test trees (6 classes; 4 classes in brackets, "
             "read off the same predictions).", "",
-            "| species | trained on all species | trained on, in the models that keep it (mean) | left out | "
-            "left out minus trained on all (points) |", "|---|---|---|---|---|"]
-    means: dict[str, list[float]] = {}
+            "| species | trained on all six | trained on: mean of the five-species models that keep it | left out | "
+            "left out minus kept (points) |", "|---|---|---|---|---|"]
     fmt = lambda a, b: "–" if a is None else f"{a:.3f} ({b:.3f})" if b is not None else f"{a:.3f}"  # noqa: E731
+
+    def gap(kept6, kept4, left6, left4):
+        if kept6 is None or left6 is None:
+            return "–"
+        return f"{100 * (left6 - kept6):+.1f}" + (f" ({100 * (left4 - kept4):+.1f})" if None not in (kept4, left4) else "")
+
+    means: dict[str, list[float]] = {}
     for sp in sorted(left):
         cells = []
         for key in ("total_accuracy_tree", "merged_4class_total"):
-            kept = [total(r, sp, key) for s2, r in left.items() if s2 != sp]
-            kept = [v for v in kept if v is not None]
+            kept = [v for v in (total(r, sp, key) for s2, r in left.items() if s2 != sp) if v is not None]
             cells.append((total(every, sp, key), float(np.mean(kept)) if kept else None, total(left[sp], sp, key)))
         (a6, k6, l6), (a4, k4, l4) = cells
-        gap = "–" if a6 is None or l6 is None else f"{100 * (l6 - a6):+.1f}" + (
-            f" ({100 * (l4 - a4):+.1f})" if a4 is not None and l4 is not None else "")
-        rows.append(f"| {sp} | {fmt(a6, a4)} | {fmt(k6, k4)} | {fmt(l6, l4)} | {gap} |")
-        for name, v in (("all6", a6), ("all4", a4), ("kept6", k6), ("kept4", k4), ("left6", l6), ("left4", l4)):
-            if a6 is not None and l6 is not None and v is not None:
-                means.setdefault(name, []).append(v)
+        rows.append(f"| {sp} | {fmt(a6, a4)} | {fmt(k6, k4)} | {fmt(l6, l4)} | {gap(k6, k4, l6, l4)} |")
+        if k6 is not None and l6 is not None:
+            for name, v in (("all6", a6), ("all4", a4), ("kept6", k6), ("kept4", k4), ("left6", l6), ("left4", l4)):
+                if v is not None:
+                    means.setdefault(name, []).append(v)
     if means.get("left6"):
         m = {k: float(np.mean(v)) for k, v in means.items()}
-        rows.append(f"| **mean of {len(means['left6'])}** | {fmt(m['all6'], m.get('all4'))} | "
-                    f"{fmt(m.get('kept6'), m.get('kept4'))} | {fmt(m['left6'], m.get('left4'))} | "
-                    f"{100 * (m['left6'] - m['all6']):+.1f}"
-                    + (f" ({100 * (m['left4'] - m['all4']):+.1f})" if "left4" in m and "all4" in m else "") + " |")
+        rows.append(f"| **mean of {len(means['left6'])}** | {fmt(m.get('all6'), m.get('all4'))} | "
+                    f"{fmt(m['kept6'], m.get('kept4'))} | {fmt(m['left6'], m.get('left4'))} | "
+                    f"{gap(m['kept6'], m.get('kept4'), m['left6'], m.get('left4'))} |")
     return rows
 
 
