@@ -155,3 +155,24 @@ def test_a_bad_name_is_a_usage_error(capsys):
     assert err.strip() == "arborseg: error: get --robot: expected letters, digits, '_', '-' or '.', got 'a/b'"
     assert main(["get", "--list", "--connect", "127.0.0.1:7447"]) == 2  # no PROTO/
     assert capsys.readouterr().err.startswith("arborseg: error: get --connect[0]: expected an endpoint")
+
+
+def test_an_edge_id_is_always_32_hex_digits():
+    """zenoh prints a 128-bit id without its leading zeros (about one id in 16 is 31 digits long):
+    `get` gives every id at full width."""
+    import zenoh
+
+    from edge.cli.get_cmd import _zid
+
+    class Replier:
+        zid = "945c192e8c6920b6d2ee4e15df61a6"  # a real id as zenoh printed it, 30 digits
+
+    assert _zid(Replier()) == "00945c192e8c6920b6d2ee4e15df61a6"
+    assert _zid(None) == ""
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    for _ in range(40):
+        with zenoh.open(conf) as s:
+            z = _zid(s.info.zid())
+            assert len(z) == 32 and int(z, 16) == int(str(s.info.zid()), 16)

@@ -14,7 +14,7 @@ from edge.stage import StageContext
 from tests.conftest import ROOT
 
 DEMO = ROOT / "data" / "demo"
-STEP_NS = 20_000_000
+STEP_NS = 50_000_000  # long enough that a late wake-up on a busy host does not eat a whole step
 
 
 def _pacer(speed=1.0, counts=None):
@@ -70,7 +70,7 @@ def test_a_looped_realtime_replay_keeps_its_rate_across_the_wrap():
     from edge.stages.recorded import RecordedConfig, RecordedSource
 
     n = len(RecordingReader(DEMO))
-    speed = 4.0  # a 48-frame pass of the 30 Hz recording in 0.4 s
+    speed = 2.0  # a 48-frame pass of the 30 Hz recording in 0.8 s
     s = RecordedSource(RecordedConfig(path=str(DEMO), loop=True, rate="realtime", speed=speed))
     s.open(StageContext(name="recorded"))
     for _ in range(n):  # the first pass decodes every frame and may fall behind

@@ -136,10 +136,12 @@ def _replies(session, selector: str, timeout: float) -> list:
 
 
 def _zid(replier) -> str:
-    """The zenoh id of the session that replied (a replier id is that plus an entity number)."""
+    """The zenoh id of the session that replied (a replier id is that plus an entity number), as 32
+    hex digits: zenoh prints the 128-bit id without its leading zeros, so one id in 16 would come out
+    31 digits long, and ids of different lengths are harder to compare by eye or in a script."""
     if replier is None:
         return ""
-    return str(getattr(replier, "zid", replier))
+    return str(getattr(replier, "zid", replier)).rjust(32, "0")
 
 
 def _decode(sample, replier) -> dict:
