@@ -1,7 +1,8 @@
 """Replay pacing (edge.pacing.ReplayPacer): a paced replay delivers frames as a camera would.
 
-The assertions are lower bounds on the time between frames: a sleep never ends early, so they hold
-on a loaded machine too (a slow machine only makes the intervals longer).
+The assertions are lower bounds on when each frame is released, counted from the first: a frame is
+never released before its due time, so they hold on a loaded machine too (a late wake-up moves one
+release later, never an earlier one; two neighbours may then be less than a period apart).
 """
 import threading
 import time
@@ -46,11 +47,10 @@ def test_the_frame_period_is_the_recordings_mean_step_over_speed():
 def test_a_new_pass_is_due_one_frame_period_after_the_last_frame():
     counts = {}
     t = _released(_pacer(counts=counts), passes=3, frames_per_pass=4)
-    steps = np.diff(t)
-    # every interval, the two wraps (after frames 4 and 8) included, is at least a frame period
-    # (less a millisecond of timer rounding); a pass restarted at once would give ~0 at the wraps
-    assert steps.min() >= STEP_NS / 1e9 - 1e-3, steps
-    assert t[-1] - t[0] >= 11 * STEP_NS / 1e9 - 1e-3
+    # frame k, the first frames of the second and third passes (k = 4, 8) included, comes k frame
+    # periods after the first at the earliest; a pass restarted at once would be a period early there
+    since = t - t[0]
+    assert (since >= np.arange(len(t)) * STEP_NS / 1e9 - 1e-3).all(), since
     assert counts == {}  # a new pass is not a timestamp gap
 
 
@@ -61,9 +61,10 @@ def test_a_jump_in_the_stamps_is_replaced_by_one_frame_period_and_counted():
     for stamp in (0, STEP_NS, 2 * STEP_NS, 10**15, 10**15 + STEP_NS):
         p.wait(stamp)
         times.append(time.monotonic())
-    steps = np.diff(times)
+    since = np.asarray(times) - times[0]
     assert counts == {"timestamp_gaps": 1}
-    assert steps.min() >= STEP_NS / 1e9 - 1e-3 and steps.max() < 1.0, steps
+    # the jump of 10**15 ns counts as one frame period: frame k is due k periods after the first
+    assert (since >= np.arange(5) * STEP_NS / 1e9 - 1e-3).all() and since[-1] < 1.0, since
 
 
 def test_a_looped_realtime_replay_keeps_its_rate_across_the_wrap():
@@ -81,7 +82,9 @@ def test_a_looped_realtime_replay_keeps_its_rate_across_the_wrap():
         times.append(time.monotonic())
     s.close()
     period = 1 / 30 / speed
-    wrap = times[n] - times[n - 1]
-    assert wrap >= 0.8 * period, f"first frame of the third pass {wrap * 1e3:.2f} ms after the last of the second"
-    # no more frames than the recorded rate allows: n + 5 intervals of a period each
-    assert times[-1] - times[0] >= (n + 5) * period * 0.95
+    since = np.asarray(times) - times[0]
+    # the first frame of the third pass is due n periods after the first of the second (a pass
+    # restarted at once released it with the second pass's last frame, a period early)
+    assert since[n] >= n * period * 0.99 - 2e-3, f"{since[n] * 1e3:.1f} ms, due at {n * period * 1e3:.1f} ms"
+    # no more frames than the recorded rate allows: n + 5 periods
+    assert since[-1] >= (n + 5) * period * 0.99 - 2e-3
