@@ -121,6 +121,19 @@ class ScheduleSection:
     #: BatchNorm layers keep their running statistics and train only their affine part: for
     #: fine-tuning a trained model (e.g. one recovered from a bundle) with small batches
     freeze_bn: bool = False
+    #: what trains: "all", or "fine_head": the full-resolution head alone (model.fine_head), every
+    #: other layer keeping model.init_from's weights and BatchNorm statistics. A head whose widths
+    #: differ from the file's starts fresh, predicting exactly what the stride-4 classifier does.
+    trainable: str = "all"
+    #: a trained model to learn from besides the labels ("" = labels only): a run's model.pt, or
+    #: the file of `arborseg recover`. The loss is (1 - distill_weight) x cross-entropy +
+    #: distill_weight x T^2 x KL(teacher || student) of the softmax at temperature T, per pixel.
+    distill_from: str = ""
+    distill_weight: float = 0.5
+    distill_temperature: float = 2.0
+
+
+TRAINABLE = ("all", "fine_head")
 
 
 @dataclass
@@ -190,6 +203,17 @@ class TrainConfig:
         if s.mode == "async" and self.model.arch not in LATE_FUSION:
             raise ValueError(f"schedule.mode: async needs a late-fusion arch ({', '.join(LATE_FUSION)}), "
                              f"got {self.model.arch!r}")
+        if s.trainable not in TRAINABLE:
+            raise ValueError(f"schedule.trainable: expected {' or '.join(TRAINABLE)}, got {s.trainable!r}")
+        if s.trainable == "fine_head" and not (self.model.fine_head and s.mode == "sync"):
+            raise ValueError("schedule.trainable: fine_head trains the head of a trained model: it needs "
+                             "model.fine_head = true and schedule.mode = \"sync\" (and model.init_from to run)")
+        if s.distill_from and not Path(s.distill_from).is_file():
+            raise ValueError(f"schedule.distill_from: {s.distill_from} is not a file (a run's model.pt or the "
+                             f"file of arborseg recover)")
+        if not (0 <= s.distill_weight <= 1 and s.distill_temperature > 0):
+            raise ValueError(f"schedule.distill_weight: expected 0..1 and distill_temperature > 0, got "
+                             f"{s.distill_weight} and {s.distill_temperature}")
         if s.weighting not in ("median_frequency", "none"):
             raise ValueError(f"schedule.weighting: expected median_frequency or none, got {s.weighting!r}")
         if s.batch_size < 1:
@@ -197,6 +221,10 @@ class TrainConfig:
         for k in ("lr", "lr_depth", "lr_rgb_encoder", "lr_rest"):
             if getattr(s, k) < 0:
                 raise ValueError(f"schedule.{k}: must be >= 0, got {getattr(s, k)}")
+        try:
+            self.model_spec.validate()
+        except ValueError as exc:
+            raise ValueError(f"model.{exc}") from None
         try:
             self.augment.validate()
         except ValueError as exc:

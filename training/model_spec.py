@@ -35,6 +35,11 @@ class ModelSpec:
     #: edge_lite with fine_head: the RGB branch reads the image at this scale (1.0, or 0.5 for a
     #: quarter of its compute; the full-resolution head keeps the detail)
     rgb_scale: float = 1.0
+    #: edge_lite with fine_head: the head's channels at stride 2 and at full resolution. The
+    #: full-resolution convs and the upsampling into them are most of the head's cost, which
+    #: grows with these widths.
+    fine_width2: int = 24
+    fine_width1: int = 16
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -55,6 +60,11 @@ class ModelSpec:
             raise ValueError(f"rgb_scale: only 0.5, and only for edge_lite with fine_head (its full-resolution "
                              f"head restores the detail), got {self.rgb_scale} for {self.arch}"
                              f"{'' if self.fine_head else ' without fine_head'}")
+        if (self.fine_width2, self.fine_width1) != (24, 16) and not self.fine_head:
+            raise ValueError("fine_width2, fine_width1: the fine head's widths need fine_head")
+        if not (1 <= self.fine_width1 <= 64 and 1 <= self.fine_width2 <= 64):
+            raise ValueError(f"fine_width2, fine_width1: expected 1..64 channels, got {self.fine_width2}, "
+                             f"{self.fine_width1}")
         if self.arch == "rgb_ha" and self.depth_channels != 2:
             raise ValueError(f"depth_channels: rgb_ha reads the 2-channel HA encoding, got {self.depth_channels}")
         if self.arch == "rgb_hha" and self.depth_channels != 3:

@@ -110,6 +110,8 @@ def phases_of(cfg: TrainConfig) -> list[tuple[str, int]]:
 
 def param_groups(phase: str, model, cfg: TrainConfig) -> list[dict]:
     s = cfg.schedule
+    if s.trainable == "fine_head":
+        return [{"params": [p for p in model.parameters() if p.requires_grad], "lr": s.lr, "name": "fine_head"}]
     if phase != "fused":
         return [{"params": list(model.parameters()), "lr": s.lr, "name": "all"}]
     g = model.lr_groups()
@@ -176,6 +178,11 @@ class Trainer:
         self.data = TrainingData(cfg, encoder, noise, eval_noise)
         self.train_refs, self.test_refs = self.data.train_refs, self.data.test_refs
         self.progress = progress and self.dist.main
+        s = cfg.schedule
+        if s.trainable == "fine_head" and not cfg.model.init_from:
+            raise ValueError("schedule.trainable: fine_head trains the head of a trained model: set model.init_from")
+        self.teacher = Teacher(Path(s.distill_from), s.distill_weight, s.distill_temperature, self.device,
+                               self.memory_format) if s.distill_from else None
         self.history: list[dict] = []
         self.ddp_checksums: dict[str, list[float]] = {}
 
@@ -240,10 +247,14 @@ class Trainer:
         """The phase's model before training; model.init_from seeds the fused or full model
         (a checkpoint of this phase, when there is one, replaces it afterwards)."""
         model = self.new_model(phase, done)
+        head_only = self.cfg.schedule.trainable == "fine_head"
         if phase in ("fused", "full") and self.cfg.model.init_from:
-            fresh = init_from_file(model, Path(self.cfg.model.init_from))
+            fresh = init_from_file(model, Path(self.cfg.model.init_from), fresh_prefix=FINE_HEAD if head_only else "")
             log.info("model.init_from %s: %d tensors start fresh%s", self.cfg.model.init_from, len(fresh),
                      f" ({', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''})" if fresh else "")
+        if head_only:
+            for name, p in model.named_parameters():
+                p.requires_grad_(name.startswith(FINE_HEAD))
         return model
 
     def run(self) -> dict:
@@ -316,6 +327,10 @@ class Trainer:
             for m in net.modules():
                 if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                     m.eval()
+        if self.cfg.schedule.trainable == "fine_head":
+            for name, m in (model or net).named_children():
+                if name != FINE_HEAD.rstrip("."):
+                    m.eval()  # frozen layers keep their BatchNorm statistics too
         pos = epoch_start(epoch, resume, self.cfg.schedule.batch_size, self.dist.world)
         dl = self.loader(ds, phase, epoch, skip_batches=pos["batches"])
         full = pos["batches"] + len(dl)
@@ -329,7 +344,7 @@ class Trainer:
                 break
             clock.batch_ready()
             pos["batches"] += 1
-            loss, samples = train_step(net, opt, batch, weights, self.device, self.memory_format)
+            loss, samples = train_step(net, opt, batch, weights, self.device, self.memory_format, self.teacher)
             if loss is not None:  # an all-void batch has no loss (0/0) and no step
                 pos.update(loss_sum=pos["loss_sum"] + loss, steps=pos["steps"] + 1,
                            samples=pos["samples"] + samples)
@@ -485,19 +500,45 @@ def epoch_start(epoch: int, resume: dict | None, batch_size: int, world: int) ->
     return dict(resume, sessions=int(resume["sessions"]) + 1)
 
 
-def train_step(net, opt, batch, weights, device: torch.device, memory: torch.memory_format
-               ) -> tuple[float | None, int]:
+def train_step(net, opt, batch, weights, device: torch.device, memory: torch.memory_format,
+               teacher: "Teacher | None" = None) -> tuple[float | None, int]:
     """One optimiser step on ``batch``: its loss and number of samples; (None, 0) and no step
     for a batch whose labels are all void."""
     labels = batch["labels"].to(device)
     if not (labels != 255).any():
         return None, 0
-    logits = net(batch["rgb"].to(device, memory_format=memory), batch["depth"].to(device, memory_format=memory))
+    rgb, depth = batch["rgb"].to(device, memory_format=memory), batch["depth"].to(device, memory_format=memory)
+    logits = net(rgb, depth)
     loss = F.cross_entropy(logits, labels, weight=weights, ignore_index=255)
+    if teacher is not None:
+        loss = (1 - teacher.weight) * loss + teacher.weight * teacher.loss(logits, rgb, depth)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
     return float(loss.detach()), labels.shape[0]
+
+
+class Teacher:
+    """A trained model whose softened predictions the student also learns (schedule.distill_from)."""
+
+    def __init__(self, path: Path, weight: float, temperature: float, device: torch.device,
+                 memory: torch.memory_format) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        spec = (state.get("meta") or {}).get("spec") if isinstance(state, dict) else None
+        if not isinstance(spec, dict) or not isinstance(state.get("model"), dict):
+            raise ValueError(f"schedule.distill_from: {path} has no model spec (expected a run's model.pt or "
+                             f"the file of arborseg recover)")
+        self.net = models.build(models.ModelSpec(**{**spec, "pretrained": False}))
+        self.net.load_state_dict(state["model"])
+        self.net.eval().requires_grad_(False).to(device).to(memory_format=memory)
+        self.weight, self.temperature = float(weight), float(temperature)
+
+    def loss(self, student_logits: torch.Tensor, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        t = self.temperature
+        with torch.no_grad():
+            target = F.log_softmax(self.net(rgb, depth) / t, dim=1)
+        kl = F.kl_div(F.log_softmax(student_logits / t, dim=1), target, reduction="none", log_target=True)
+        return kl.sum(dim=1).mean() * t * t
 
 
 def epoch_record(phase: str, epoch: int, pos: dict, opt, world: int) -> dict:
@@ -669,11 +710,17 @@ def _atomic_torch(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def init_from_file(model: torch.nn.Module, path: Path) -> list[str]:
+#: the fine head's parameter prefix in FineLateFusion (schedule.trainable = "fine_head")
+FINE_HEAD = "refine."
+
+
+def init_from_file(model: torch.nn.Module, path: Path, fresh_prefix: str = "") -> list[str]:
     """Copy the tensors of ``path`` (a run's model.pt, a PHASE-*.pt checkpoint or a bare state
     dict) into ``model``; returns the model's keys the file lacks, which keep their fresh
     values. A key the model does not have, or a shape that differs, is an error that names it:
-    the file is then of another architecture."""
+    the file is then of another architecture. With ``fresh_prefix``, the module under it is
+    taken from the file only when every one of its tensors fits; otherwise all of it starts fresh
+    (a head of other widths than the file's)."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or foreign file: torch raises pickle/zip errors of many kinds
@@ -683,6 +730,11 @@ def init_from_file(model: torch.nn.Module, path: Path) -> list[str]:
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"model.init_from: {path} holds no state dict (expected a model.pt or a checkpoint)")
     own = model.state_dict()
+    if fresh_prefix:
+        under = [k for k in state if k.startswith(fresh_prefix)]
+        if any(k not in own or state[k].shape != own[k].shape for k in under):
+            log.info("model.init_from: %s differs from this model's: it starts fresh", fresh_prefix.rstrip("."))
+            state = {k: v for k, v in state.items() if not k.startswith(fresh_prefix)}
     extra = sorted(set(state) - set(own))
     if extra:
         raise ValueError(f"model.init_from: {path} has {len(extra)} tensors this model lacks "

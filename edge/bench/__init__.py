@@ -20,6 +20,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "cameras": ("edge.bench.cameras", "camera sources' host-side conversion (oakd, kinect2) and the fast OAK probe"),
     "mavlink": ("edge.bench.mavlink", "hint rates and hint age at send: scene at 30 fps -> mavlink sink -> monitor"),
     "png": ("edge.bench.png", "PNG encoding of a recording's colour, depth and labels: shipped settings vs libpng's defaults"),
+    "network": ("edge.bench.network", "the network alone on its self-test frame, one core by default: bundles interleaved"),
     "host": ("edge.bench.host", "this machine's own tail: fixed work on one thread, alone and with the other cores busy"),
 }
 

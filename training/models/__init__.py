@@ -52,7 +52,7 @@ def build(spec: ModelSpec) -> nn.Module:
     if spec.fine_head:
         return FineLateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes,
                               stride2_channels=Lite0Encoder.STRIDE2_CHANNELS, fusion_kernel=spec.fusion_kernel,
-                              rgb_scale=spec.rgb_scale)
+                              rgb_scale=spec.rgb_scale, head_widths=(spec.fine_width2, spec.fine_width1))
     return LateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes, fusion_kernel=spec.fusion_kernel)
 
 

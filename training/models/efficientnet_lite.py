@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .pooling import block_mean
+
 # (repeats, kernel, stride, expand ratio, out channels) per stage, EfficientNet-Lite0
 LITE0_STAGES = ((1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80),
                 (3, 5, 1, 6, 112), (4, 5, 2, 6, 192), (1, 3, 1, 6, 320))
@@ -150,8 +152,7 @@ class Lite0Features(nn.Module):
 
     def forward(self, x):
         if self.pool > 1:
-            # ceil_mode: odd sizes keep their last row/column instead of dropping it
-            x = F.avg_pool2d(x, self.pool, ceil_mode=True)
+            x = block_mean(x, self.pool)
         return self.decoder(self.encoder(x))
 
     def forward_fine(self, x):

@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .pooling import block_mean
+
 
 def _upsample_to(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     if x.shape[-2:] == ref.shape[-2:]:
@@ -76,8 +78,8 @@ class LateFusion(nn.Module):
         self.classifier = nn.Conv2d(fusion_channels, num_classes, 1)
 
     def rgb_input(self, rgb: torch.Tensor) -> torch.Tensor:
-        """The image the RGB branch reads: pooled when rgb_scale < 1 (ceil_mode keeps odd edges)."""
-        return F.avg_pool2d(rgb, self.rgb_pool, ceil_mode=True) if self.rgb_pool > 1 else rgb
+        """The image the RGB branch reads: block-averaged when rgb_scale < 1."""
+        return block_mean(rgb, self.rgb_pool) if self.rgb_pool > 1 else rgb
 
     def fused(self, rgb_features: torch.Tensor, depth: torch.Tensor | None) -> torch.Tensor:
         """The fusion conv's output: RGB features concatenated with the depth branch's at their size."""
@@ -140,11 +142,11 @@ class FineLateFusion(LateFusion):
 
     def __init__(self, rgb_branch: nn.Module, depth_branch: nn.Module, num_classes: int,
                  fusion_channels: int = 64, stride2_channels: int = 16, fusion_kernel: int = 3,
-                 rgb_scale: float = 1.0) -> None:
+                 rgb_scale: float = 1.0, head_widths: tuple[int, int] = (24, 16)) -> None:
         super().__init__(rgb_branch, depth_branch, num_classes, fusion_channels, fusion_kernel, rgb_scale)
         if not hasattr(rgb_branch, "forward_fine"):
             raise ValueError(f"fine head: the RGB branch ({type(rgb_branch).__name__}) has no stride-2 features")
-        self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes)
+        self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes, *head_widths)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
         stride2, fr = self.rgb_branch.forward_fine(self.rgb_input(rgb))

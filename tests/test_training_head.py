@@ -1,0 +1,132 @@
+"""The fine head's widths, training the head alone on a trained model, distillation, and the
+block mean that the pooled inputs use."""
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import toy_run_dict  # noqa: E402
+from training import config as config_mod  # noqa: E402
+from training import models  # noqa: E402
+from training.train import Teacher, Trainer  # noqa: E402
+
+EDGE = {"arch": "edge_lite", "pretrained": False, "fine_head": True}
+RUN = {"run": {"seed": 5}, "schedule": {"epochs": 1, "max_steps_per_epoch": 2, "val_frames": 2}}
+
+
+def cfg(toy, out, name, **sections):
+    return config_mod.from_dict(toy_run_dict(toy, out, name, RUN, **sections), "test")
+
+
+@pytest.fixture(scope="module")
+def base(toy, tmp_path_factory):
+    """A trained edge model with the default head (24 / 16 channels)."""
+    out = tmp_path_factory.mktemp("base")
+    rd = Trainer(cfg(toy, out, "base", model=EDGE), progress=False).run()["run_dir"]
+    return Path(rd) / "model.pt"
+
+
+def _state(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_head_widths_shape_the_head_and_are_checked():
+    spec = models.ModelSpec("edge_lite", 6, 3, pretrained=False, fine_head=True, fine_width2=12, fine_width1=8)
+    net = models.build(spec)
+    assert net.refine.project[0].out_channels == 12 and net.refine.mix2[1].out_channels == 8
+    assert net.refine.image[0].out_channels == 8 and net.refine.out.in_channels == 8
+    with pytest.raises(ValueError, match="fine head's widths need fine_head"):
+        models.ModelSpec("edge_lite", 6, 3, fine_width1=8).validate()
+    with pytest.raises(ValueError, match="expected 1..64 channels, got 24, 0"):
+        models.ModelSpec("edge_lite", 6, 3, fine_head=True, fine_width1=0).validate()
+
+
+def test_config_errors_of_head_training_name_the_key(toy, tmp_path, base):
+    with pytest.raises(ValueError, match=r"schedule\.trainable: expected all or fine_head, got 'head'"):
+        cfg(toy, tmp_path, "x", model=EDGE, schedule={"trainable": "head"})
+    with pytest.raises(ValueError, match=r"schedule\.trainable: fine_head .* needs model\.fine_head = true"):
+        cfg(toy, tmp_path, "x", model={"arch": "edge_lite", "pretrained": False}, schedule={"trainable": "fine_head"})
+    with pytest.raises(ValueError, match=r"schedule\.trainable: fine_head .*: set model\.init_from"):
+        Trainer(cfg(toy, tmp_path, "x", model=EDGE, schedule={"trainable": "fine_head"}), progress=False)
+    with pytest.raises(ValueError, match=r"model\.fine_width2, fine_width1: the fine head's widths need fine_head"):
+        cfg(toy, tmp_path, "x", model={"arch": "edge_lite", "pretrained": False, "fine_width1": 8})
+    with pytest.raises(ValueError, match=r"schedule\.distill_from: .*nope\.pt is not a file"):
+        cfg(toy, tmp_path, "x", model=EDGE, schedule={"distill_from": str(tmp_path / "nope.pt")})
+    with pytest.raises(ValueError, match=r"schedule\.distill_weight: expected 0\.\.1"):
+        cfg(toy, tmp_path, "x", model=EDGE, schedule={"distill_weight": 1.5})
+
+
+def test_a_narrower_head_trains_alone_on_the_trained_model(toy, tmp_path, base):
+    c = cfg(toy, tmp_path, "narrow", model={**EDGE, "fine_width2": 8, "fine_width1": 4, "init_from": str(base)},
+            schedule={"trainable": "fine_head", "lr": 0.05})
+    t = Trainer(c, progress=False)
+    start = t.start_model("full", {})
+    old = _state(base)
+    # everything but the head comes from the file; the head of other widths starts fresh, its
+    # last conv at zero, so the model starts as the stride-4 classifier alone
+    assert all(torch.equal(v, old[k]) for k, v in start.state_dict().items() if not k.startswith("refine."))
+    assert not start.refine.out.weight.any() and not start.refine.out.bias.any()
+    assert {n for n, p in start.named_parameters() if p.requires_grad} == \
+        {n for n, _ in start.named_parameters() if n.startswith("refine.")}
+    rd = Path(t.run()["run_dir"])
+    new = _state(rd / "model.pt")
+    frozen = [k for k in new if not k.startswith("refine.")]
+    # weights and BatchNorm statistics of every frozen layer unchanged after two steps
+    assert frozen and all(torch.equal(new[k], old[k]) for k in frozen)
+    assert new["refine.out.weight"].shape == (6, 4, 1, 1) and new["refine.out.weight"].abs().sum() > 0
+    assert not torch.equal(new["refine.image.1.running_mean"], torch.zeros(4))  # the head's own BN learns
+
+
+def test_a_head_of_the_same_widths_is_taken_from_the_file(toy, tmp_path, base):
+    c = cfg(toy, tmp_path, "same", model={**EDGE, "init_from": str(base)}, schedule={"trainable": "fine_head"})
+    start = Trainer(c, progress=False).start_model("full", {})
+    old = _state(base)
+    assert all(torch.equal(v, old[k]) for k, v in start.state_dict().items())
+
+
+def test_distillation_loss_is_zero_for_the_teachers_own_logits(toy, tmp_path, base):
+    teacher = Teacher(base, 0.5, 2.0, torch.device("cpu"), torch.contiguous_format)
+    g = torch.Generator().manual_seed(0)
+    rgb, depth = torch.rand(2, 3, 37, 45, generator=g), torch.rand(2, 3, 37, 45, generator=g)
+    own = teacher.net(rgb, depth)
+    assert float(teacher.loss(own, rgb, depth)) == pytest.approx(0.0, abs=1e-5)
+    other = own + torch.randn(own.shape, generator=g)
+    assert float(teacher.loss(other, rgb, depth)) > 0.01
+    # a run that learns from the teacher alone (weight 1) trains and writes its model
+    c = cfg(toy, tmp_path, "kd", model={**EDGE, "fine_width1": 8, "init_from": str(base)},
+            schedule={"trainable": "fine_head", "distill_from": str(base), "distill_weight": 1.0})
+    rd = Path(Trainer(c, progress=False).run()["run_dir"])
+    assert _state(rd / "model.pt")["refine.out.weight"].abs().sum() > 0
+    bare = tmp_path / "bare.pt"
+    torch.save({"model": _state(base)}, bare)
+    with pytest.raises(ValueError, match=r"distill_from: .*bare\.pt has no model spec"):
+        Teacher(bare, 0.5, 2.0, torch.device("cpu"), torch.contiguous_format)
+
+
+@pytest.mark.parametrize("size", [(12, 8), (13, 9)])
+def test_block_mean_is_the_ceil_mode_pool_and_exports_without_it_where_k_divides(size):
+    onnx = pytest.importorskip("onnx")
+    import torch.nn.functional as F
+
+    from training.models.pooling import block_mean
+
+    x = torch.rand(1, 3, *size)
+    assert torch.equal(block_mean(x, 4), F.avg_pool2d(x, 4, ceil_mode=True))
+
+    class Pool(torch.nn.Module):
+        def forward(self, x):
+            return block_mean(x, 4)
+
+    f = io.BytesIO()
+    torch.onnx.export(Pool(), (x,), f, opset_version=17, dynamo=False)
+    (node,) = [n for n in onnx.load_from_string(f.getvalue()).graph.node if n.op_type == "AveragePool"]
+    ceil = {a.name: a.i for a in node.attribute}.get("ceil_mode", 0)
+    assert ceil == (0 if size == (12, 8) else 1)
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(f.getvalue(), providers=["CPUExecutionProvider"])
+    (got,) = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})
+    np.testing.assert_allclose(got, block_mean(x, 4).numpy(), rtol=0, atol=1e-6)
