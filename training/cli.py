@@ -39,15 +39,21 @@ def _fail(msg: str) -> int:
 def register_train(sub) -> None:
     p = sub.add_parser("train", help="train a model from a TOML config, or run an experiment grid",
                        description="arborseg train CONFIG.toml [--resume]   |   "
-                                   "arborseg train experiment table2|table3|species|loso --scale smoke|cpu|paper --data DIR",
+                                   "arborseg train experiment table2|table3|species|loso --scale smoke|cpu|paper --data DIR"
+                                   "   |   arborseg train recipe --data DIR --out DIR [--without SPECIES]",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("config", help="run config (TOML), or the word 'experiment'")
+    p.add_argument("config", help="run config (TOML), or the word 'experiment', or the word 'recipe' (the shipped "
+                                  "model's four training steps, resumable)")
     p.add_argument("experiment", nargs="?", help="with 'experiment': table2, table3, species or loso "
                                                    "(leave one species out)")
     p.add_argument("--resume", action="store_true", help="continue an existing run directory from its checkpoints")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config key (repeatable), e.g. --set schedule.epochs=3")
-    p.add_argument("--scale", default="smoke", help="experiment scale: smoke, cpu or paper")
+    p.add_argument("--scale", help="experiment scale: smoke (default), cpu or paper; recipe: shipped (default) "
+                                   "or smoke")
+    p.add_argument("--without", metavar="SPECIES", help="recipe: train on every species but this one "
+                                                        "(leave one species out)")
+    p.add_argument("--threads", type=int, default=0, help="recipe: torch threads (0 = one per core)")
     p.add_argument("--data", help="experiment dataset (a recording or folder of recordings); 'toy' makes a tiny "
                                   "analytic one")
     p.add_argument("--out", help="experiment output folder (default runs/experiment-NAME-SCALE)")
@@ -74,6 +80,8 @@ def _train(args) -> int:
         log.propagate = False  # a library that configures the root logger would print it twice
     if args.config == "experiment":
         return _experiment(args)
+    if args.config == "recipe":
+        return _recipe(args)
     from . import config as config_mod
 
     try:
@@ -101,11 +109,32 @@ def _train(args) -> int:
     return 0
 
 
+def _recipe(args) -> int:
+    if args.experiment:
+        return _fail(f"train recipe: unexpected argument {args.experiment!r} (the options are --data, --out, "
+                     f"--without, --scale, --threads)")
+    if not args.data or not args.out:
+        return _fail("train recipe: --data (instances 0-3 for training and a last one for validation of every "
+                     "species) and --out (the runs' folder) are needed")
+    if not Path(args.data).is_dir():
+        return _fail(f"--data: {args.data} is not a folder")
+    from .recipe import run_recipe
+
+    try:
+        body = run_recipe(args.data, args.out, args.without, args.scale or "shipped", args.threads, args.seed,
+                          progress=not args.no_progress)
+    except ValueError as exc:
+        return _fail(str(exc))
+    print(json.dumps(body))
+    return 0
+
+
 def _experiment(args) -> int:
     if not args.experiment:
         return _fail("train experiment: name the experiment: table2, table3, species or loso")
     from .experiments import SCALES, run_experiment
 
+    args.scale = args.scale or "smoke"
     if args.scale not in SCALES:
         return _fail(f"--scale: unknown {args.scale!r}; choose one of {', '.join(SCALES)}")
     out = Path(args.out or f"runs/experiment-{args.experiment}-{args.scale}")

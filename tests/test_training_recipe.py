@@ -1,0 +1,66 @@
+"""`arborseg train recipe`: the shipped model's four steps on toy data, each from the one before,
+leaving a species out, and a second run that finds everything done."""
+from __future__ import annotations
+
+import json
+import tomllib
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import arborseg  # noqa: E402
+
+STEPS = ("stride4", "fine", "fast", "head")
+
+
+@pytest.fixture(scope="module")
+def toy3(tmp_path_factory):
+    from training.toydata import make_toy_dataset
+
+    return make_toy_dataset(tmp_path_factory.mktemp("toy3") / "data", species=3, instances=2, frames=3,
+                            width=48, height=40)
+
+
+def _model(run):
+    return torch.load(run / "model.pt", weights_only=True)
+
+
+def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tmp_path):
+    out = tmp_path / "out"
+    args = ("train", "recipe", "--data", toy3, "--out", out, "--scale", "smoke", "--without", "species0",
+            "--threads", "1", "--no-progress")
+    p = arborseg(*args, timeout=600, check=True)
+    body = json.loads(p.stdout.strip().splitlines()[-1])
+    runs = {s: out / "runs" / f"recipe-{s}-without-species0" for s in STEPS}
+    assert [body["steps"][s]["run_dir"] for s in STEPS] == [str(r) for r in runs.values()]
+    for s, run in runs.items():
+        cfg = tomllib.loads((run / "config.toml").read_text())
+        assert cfg["split"]["train_species"] == ["species1", "species2"], s
+    init = {s: tomllib.loads((runs[s] / "config.toml").read_text())["model"]["init_from"] for s in STEPS}
+    assert init == {"stride4": "", "fine": str(runs["stride4"] / "model.pt"),
+                    "fast": str(runs["fine"] / "model.pt"), "head": str(runs["fast"] / "model.pt")}
+    # step 2 trains only the fused phase: its branch phases are step 1's, byte for byte
+    for f in ("rgb-final.pt", "depth-final.pt"):
+        assert (runs["fine"] / "checkpoints" / f).read_bytes() == (runs["stride4"] / "checkpoints" / f).read_bytes()
+    # step 4: the narrower head, every other tensor as step 3 left it
+    fast, head = _model(runs["fast"]), _model(runs["head"])
+    spec = head["meta"]["spec"]
+    assert (spec["fine_width2"], spec["fine_width1"], spec["rgb_scale"], spec["depth_pool"]) == (16, 8, 0.5, 4)
+    assert head["model"]["refine.out.weight"].shape[1] == 8 and fast["model"]["refine.out.weight"].shape[1] == 16
+    kept = [k for k in head["model"] if not k.startswith("refine.")]
+    assert kept and all(torch.equal(head["model"][k], fast["model"][k]) for k in kept)
+    stamps = {s: (r / "model.pt").stat().st_mtime_ns for s, r in runs.items()}
+    p = arborseg(*args, timeout=300, check=True)
+    assert {s: (r / "model.pt").stat().st_mtime_ns for s, r in runs.items()} == stamps  # nothing retrained
+    assert "[1/4]" not in p.stdout
+
+
+def test_recipe_errors_are_one_line(toy3, tmp_path):
+    p = arborseg("train", "recipe", "--data", toy3, "--out", tmp_path, "--without", "oak", timeout=120)
+    assert p.returncode == 2 and p.stderr.strip().count("\n") == 0
+    assert "--without: 'oak' is not a species" in p.stderr and "species0" in p.stderr
+    p = arborseg("train", "recipe", "--data", toy3, timeout=60)
+    assert p.returncode == 2 and "--out" in p.stderr
+    p = arborseg("train", "recipe", "--data", toy3, "--out", tmp_path, "--scale", "cpu", timeout=60)
+    assert p.returncode == 2 and "--scale: unknown 'cpu' for the recipe" in p.stderr
