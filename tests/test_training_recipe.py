@@ -29,7 +29,7 @@ def _model(run):
 def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tmp_path):
     out = tmp_path / "out"
     args = ("train", "recipe", "--data", toy3, "--out", out, "--scale", "smoke", "--without", "species0",
-            "--threads", "1", "--no-progress")
+            "--threads", "1", "--no-progress", "--cache", tmp_path / "cache")
     p = arborseg(*args, timeout=600, check=True)
     body = json.loads(p.stdout.strip().splitlines()[-1])
     runs = {s: out / "runs" / f"recipe-{s}-without-species0" for s in STEPS}
@@ -37,6 +37,8 @@ def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tm
     for s, run in runs.items():
         cfg = tomllib.loads((run / "config.toml").read_text())
         assert cfg["split"]["train_species"] == ["species1", "species2"], s
+        assert cfg["data"]["cache"] == str(tmp_path / "cache"), s
+    assert any((tmp_path / "cache").rglob("*.npy"))  # the steps read their HHA from one cache
     init = {s: tomllib.loads((runs[s] / "config.toml").read_text())["model"]["init_from"] for s in STEPS}
     assert init == {"stride4": "", "fine": str(runs["stride4"] / "model.pt"),
                     "fast": str(runs["fine"] / "model.pt"), "head": str(runs["fast"] / "model.pt")}

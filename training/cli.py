@@ -54,6 +54,7 @@ def register_train(sub) -> None:
     p.add_argument("--without", metavar="SPECIES", help="recipe: train on every species but this one "
                                                         "(leave one species out)")
     p.add_argument("--threads", type=int, default=0, help="recipe: torch threads (0 = one per core)")
+    p.add_argument("--cache", default="", metavar="DIR", help="recipe: keep each frame's HHA here (data.cache)")
     p.add_argument("--data", help="experiment dataset (a recording or folder of recordings); 'toy' makes a tiny "
                                   "analytic one")
     p.add_argument("--out", help="experiment output folder (default runs/experiment-NAME-SCALE)")
@@ -122,7 +123,7 @@ def _recipe(args) -> int:
 
     try:
         body = run_recipe(args.data, args.out, args.without, args.scale or "shipped", args.threads, args.seed,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, cache=args.cache)
     except ValueError as exc:
         return _fail(str(exc))
     print(json.dumps(body))
