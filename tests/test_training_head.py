@@ -44,6 +44,39 @@ def test_head_widths_shape_the_head_and_are_checked():
         models.ModelSpec("edge_lite", 6, 3, fine_head=True, fine_width1=0).validate()
 
 
+def test_a_head_without_residual_gives_the_logits_and_drops_the_stride4_upsampling():
+    onnx = pytest.importorskip("onnx")
+    kw = dict(pretrained=False, fine_head=True, fine_width2=8, fine_width1=4)
+    torch.manual_seed(0)
+    net = models.build(models.ModelSpec("edge_lite", 6, 3, fine_residual=False, fine_image_kernel=1, **kw)).eval()
+    assert net.refine.image[0].kernel_size == (1, 1)
+    torch.nn.init.normal_(net.refine.out.weight)
+    rgb, depth = torch.rand(1, 3, 37, 45), torch.rand(1, 3, 37, 45)
+    with torch.no_grad():
+        stride2, fr = net.rgb_branch.forward_fine(net.rgb_input(rgb))
+        head = net.refine(net.fused(fr, depth), stride2, rgb)
+        assert torch.equal(net(rgb, depth), head)
+        net.residual = True  # the same weights with the stride-4 logits added differ
+        assert not torch.equal(net(rgb, depth), head)
+        net.residual = False
+
+    def graph(m):
+        f = io.BytesIO()
+        torch.onnx.export(m, (rgb, depth), f, opset_version=17, dynamo=False)
+        return onnx.load_from_string(f.getvalue()).graph
+
+    ops = [n.op_type for n in graph(net).node]
+    residual = models.build(models.ModelSpec("edge_lite", 6, 3, **kw)).eval()
+    ops_residual = [n.op_type for n in graph(residual).node]
+    # one Resize (the classifier's logits to full size) and one Add fewer; the classifier is not run
+    assert ops_residual.count("Resize") - ops.count("Resize") == 1
+    assert ops_residual.count("Conv") - ops.count("Conv") == 1
+    with pytest.raises(ValueError, match="fine_image_kernel: expected 3 or 1, got 5"):
+        models.ModelSpec("edge_lite", 6, 3, fine_head=True, fine_image_kernel=5).validate()
+    with pytest.raises(ValueError, match="options of the fine head; they need fine_head"):
+        models.ModelSpec("edge_lite", 6, 3, fine_residual=False).validate()
+
+
 def test_config_errors_of_head_training_name_the_key(toy, tmp_path, base):
     with pytest.raises(ValueError, match=r"schedule\.trainable: expected all or fine_head, got 'head'"):
         cfg(toy, tmp_path, "x", model=EDGE, schedule={"trainable": "head"})

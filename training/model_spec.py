@@ -40,6 +40,12 @@ class ModelSpec:
     #: grows with these widths.
     fine_width2: int = 24
     fine_width1: int = 16
+    #: edge_lite with fine_head: the head's output is a correction added to the stride-4
+    #: classifier's upsampled logits (true), or the logits themselves (false: no upsampling of the
+    #: stride-4 logits, a sixth of the shipped network's full-resolution work less)
+    fine_residual: bool = True
+    #: edge_lite with fine_head: the kernel of the head's conv over the full-size image, 3 or 1
+    fine_image_kernel: int = 3
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -62,6 +68,10 @@ class ModelSpec:
                              f"{'' if self.fine_head else ' without fine_head'}")
         if (self.fine_width2, self.fine_width1) != (24, 16) and not self.fine_head:
             raise ValueError("fine_width2, fine_width1: the fine head's widths need fine_head")
+        if (not self.fine_residual or self.fine_image_kernel != 3) and not self.fine_head:
+            raise ValueError("fine_residual, fine_image_kernel: options of the fine head; they need fine_head")
+        if self.fine_image_kernel not in (1, 3):
+            raise ValueError(f"fine_image_kernel: expected 3 or 1, got {self.fine_image_kernel}")
         if not (1 <= self.fine_width1 <= 64 and 1 <= self.fine_width2 <= 64):
             raise ValueError(f"fine_width2, fine_width1: expected 1..64 channels, got {self.fine_width2}, "
                              f"{self.fine_width1}")

@@ -108,7 +108,8 @@ def _dw_block(cin: int, cout: int) -> nn.Sequential:
 class FineRefinement(nn.Module):
     """Stride 4 -> 2 -> 1: brings fused features back to the input's resolution with the RGB
     encoder's stride-2 features and the image itself as skips, and returns a correction to
-    the stride-4 classifier's upsampled logits.
+    the stride-4 classifier's upsampled logits (or, with ``residual`` off in FineLateFusion, the
+    logits themselves).
 
     Why: at 256x212 most twig pixels and the crown's gaps are under a 4x4 block, and
     `arborseg ceiling` puts the best total accuracy of any stride-4 output at 0.83 (6 classes)
@@ -117,12 +118,13 @@ class FineRefinement(nn.Module):
     """
 
     def __init__(self, fused_channels: int, stride2_channels: int, num_classes: int,
-                 width2: int = 24, width1: int = 16) -> None:
+                 width2: int = 24, width1: int = 16, image_kernel: int = 3) -> None:
         super().__init__()
         self.project = nn.Sequential(nn.Conv2d(fused_channels, width2, 1, bias=False), nn.BatchNorm2d(width2))
         self.lateral2 = nn.Sequential(nn.Conv2d(stride2_channels, width2, 1, bias=False), nn.BatchNorm2d(width2))
         self.mix2 = _dw_block(width2, width1)
-        self.image = nn.Sequential(nn.Conv2d(3, width1, 3, padding=1, bias=False), nn.BatchNorm2d(width1))
+        self.image = nn.Sequential(nn.Conv2d(3, width1, image_kernel, padding=image_kernel // 2, bias=False),
+                                   nn.BatchNorm2d(width1))
         self.mix1 = _dw_block(width1, width1)
         self.out = nn.Conv2d(width1, num_classes, 1)
         nn.init.zeros_(self.out.weight)
@@ -138,20 +140,28 @@ class FineRefinement(nn.Module):
 class FineLateFusion(LateFusion):
     """LateFusion + FineRefinement: the same fusion and classifier at stride 4 (so a LateFusion
     checkpoint loads into it), plus the full-resolution correction. The RGB branch must offer
-    ``forward_fine`` (Lite0Features)."""
+    ``forward_fine`` (Lite0Features).
+
+    ``residual`` off: the head's output is the logits, and the stride-4 classifier is kept only
+    so that a residual model's checkpoint loads; its upsampling (the largest single operation of
+    the network on one AVX2 core after the encoders) is gone from the graph."""
 
     def __init__(self, rgb_branch: nn.Module, depth_branch: nn.Module, num_classes: int,
                  fusion_channels: int = 64, stride2_channels: int = 16, fusion_kernel: int = 3,
-                 rgb_scale: float = 1.0, head_widths: tuple[int, int] = (24, 16)) -> None:
+                 rgb_scale: float = 1.0, head_widths: tuple[int, int] = (24, 16), residual: bool = True,
+                 image_kernel: int = 3) -> None:
         super().__init__(rgb_branch, depth_branch, num_classes, fusion_channels, fusion_kernel, rgb_scale)
         if not hasattr(rgb_branch, "forward_fine"):
             raise ValueError(f"fine head: the RGB branch ({type(rgb_branch).__name__}) has no stride-2 features")
-        self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes, *head_widths)
+        self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes, *head_widths,
+                                     image_kernel=image_kernel)
+        self.residual = bool(residual)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
         stride2, fr = self.rgb_branch.forward_fine(self.rgb_input(rgb))
         fused = self.fused(fr, depth)
-        return _upsample_to(self.classifier(fused), rgb) + self.refine(fused, stride2, rgb)
+        head = self.refine(fused, stride2, rgb)
+        return _upsample_to(self.classifier(fused), rgb) + head if self.residual else head
 
 
 class ScaledInput(nn.Module):
