@@ -34,3 +34,29 @@ def test_bundle_eval_cli_graph_settings():
                  "hha.resolution=model", timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert json.loads(p.stdout)["graph_settings"] == ["hha.resolution=model"]
+
+
+@pytest.mark.slow
+def test_bundle_eval_records_its_report_in_the_bundle(tmp_path):
+    import shutil
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(ROOT / "models" / "default", bundle)
+    before = json.loads((bundle / "model.json").read_text())
+    p = arborseg("eval", bundle, "--data", "data/demo", "--limit", "2", "--json", "--record", "demo_kinect",
+                 "--noise", "kinect", timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rep = json.loads(p.stdout)
+    meta = json.loads((bundle / "model.json").read_text())
+    got = meta["evaluation"]["demo_kinect"]
+    assert got["total_accuracy_tree"] == rep["total_accuracy_tree"] and got["images"] == 2
+    assert got["noise"] == "kinect" and got["merged_4class_total"] == rep["merged_4class"]["total_accuracy_tree"]
+    assert "--record demo_kinect" in got["command"] and "INT8 path" in got["cpu"]
+    # the main evaluation and the other summaries are kept
+    assert meta["evaluation"]["total_accuracy_tree"] == before["evaluation"]["total_accuracy_tree"]
+    assert meta["evaluation"]["kinect_noise"] == before["evaluation"]["kinect_noise"]
+    p = arborseg("eval", bundle, "--data", "data/demo", "--limit", "2", "--json", "--record", "test", timeout=300)
+    meta = json.loads((bundle / "model.json").read_text())
+    assert meta["evaluation"]["total_accuracy_tree"] == json.loads(p.stdout)["total_accuracy_tree"]
+    assert meta["evaluation"]["images"] == 2 and meta["evaluation"]["demo_kinect"] == got  # summaries stay
+    assert {k: v for k, v in meta.items() if k != "evaluation"} == {k: v for k, v in before.items() if k != "evaluation"}

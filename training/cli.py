@@ -174,6 +174,9 @@ def register_eval(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a bundle only: a setting of the edge graph it is scored through (repeatable), e.g. "
                         "hha.resolution=model")
+    p.add_argument("--record", metavar="NAME", help="a bundle only: write the report into its model.json: NAME "
+                   "'test' as the bundle's evaluation, any other name (e.g. kinect_noise, validation) as a "
+                   "summary under evaluation.NAME")
     p.add_argument("--json", action="store_true", help="print the full report as one JSON object")
     p.add_argument("--out", help="write the report here (default RUN/eval.json)")
     p.set_defaults(func=_eval)
@@ -202,6 +205,13 @@ def _eval_bundle(args) -> int:
     rep.update({"run": Path(args.run).name, "split": "all", "model": str(Path(args.run) / "model.onnx")})
     if args.set:
         rep["graph_settings"] = list(args.set)
+    if args.record:
+        from .export import record_evaluation
+
+        try:
+            record_evaluation(Path(args.run), rep, "arborseg eval " + " ".join(sys.argv[2:]), args.record)
+        except ValueError as exc:
+            return _fail(str(exc))
     if args.out:
         write(rep, Path(args.out))
     print(json.dumps(rep) if args.json else markdown(rep))
@@ -215,9 +225,9 @@ def _eval(args) -> int:
         return _eval_bundle(args)
     if args.bundle and args.onnx:
         return _fail("--bundle evaluates DIR/model.onnx; give --bundle or --onnx, not both")
-    if args.set:
-        return _fail(f"--set: {args.run} is a training run, scored in torch; --set changes the edge graph a "
-                     "model bundle is scored through")
+    if args.set or args.record:
+        return _fail(f"--{'set' if args.set else 'record'}: {args.run} is a training run, scored in torch; "
+                     f"--{'set' if args.set else 'record'} is for a model bundle scored through the edge graph")
     onnx = str(Path(args.bundle) / "model.onnx") if args.bundle else args.onnx
     try:
         rep = evaluate(args.run, args.data, args.split, args.noise, limit=args.limit, progress=not args.json,

@@ -398,12 +398,27 @@ def quantize(fp32_path: Path, int8_path: Path, calibration: list, frames: list, 
     return out
 
 
-def record_evaluation(bundle_dir: Path, report: dict, command: str) -> None:
-    """Write an evaluation report of the bundle's own network into its model.json (atomically)."""
+#: what model.json keeps of an evaluation recorded under a name of its own (beside the main one)
+SUMMARY_KEYS = ("data", "noise", "images", "total_accuracy_tree", "miou", "recall")
+
+
+def record_evaluation(bundle_dir: Path, report: dict, command: str, name: str = "test") -> None:
+    """Write an evaluation report of the bundle's own network into its model.json (atomically).
+    ``name`` "test": the report is the bundle's evaluation (the summaries recorded under other
+    names stay beside it); any other name: a summary of it under evaluation[name]."""
+    from edge.cpu import describe
+
     mj = bundle_dir / "model.json"
     try:
         meta = json.loads(mj.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"--bundle: {mj}: cannot read the bundle's model.json ({exc})") from None
-    meta["evaluation"] = dict(report, command=command)
+        raise ValueError(f"{mj}: cannot read the bundle's model.json ({exc})") from None
+    old = meta.get("evaluation") if isinstance(meta.get("evaluation"), dict) else {}
+    if name == "test":
+        kept = {k: v for k, v in old.items() if isinstance(v, dict) and "total_accuracy_tree" in v}
+        meta["evaluation"] = dict(report, command=command, cpu=describe(), **kept)
+    else:
+        summary = {k: report[k] for k in SUMMARY_KEYS if k in report}
+        summary["merged_4class_total"] = report.get("merged_4class", {}).get("total_accuracy_tree")
+        meta["evaluation"] = dict(old, **{name: dict(summary, command=command, cpu=describe())})
     write_model_json(bundle_dir, meta)
