@@ -1,4 +1,4 @@
-"""`arborseg train recipe`: the shipped model's four steps on toy data, each from the one before,
+"""`arborseg train recipe`: the shipped model's five steps on toy data, each from the one before,
 leaving a species out, and a second run that finds everything done."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 
 from conftest import arborseg  # noqa: E402
 
-STEPS = ("stride4", "fine", "fast", "head")
+STEPS = ("stride4", "fine", "fast", "head", "joint")
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,10 @@ def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tm
     assert any((tmp_path / "cache").rglob("*.npy"))  # the steps read their HHA from one cache
     init = {s: tomllib.loads((runs[s] / "config.toml").read_text())["model"]["init_from"] for s in STEPS}
     assert init == {"stride4": "", "fine": str(runs["stride4"] / "model.pt"),
-                    "fast": str(runs["fine"] / "model.pt"), "head": str(runs["fast"] / "model.pt")}
+                    "fast": str(runs["fine"] / "model.pt"), "head": str(runs["fast"] / "model.pt"),
+                    "joint": str(runs["head"] / "model.pt")}
+    joint = tomllib.loads((runs["joint"] / "config.toml").read_text())["schedule"]
+    assert (joint["trainable"], joint["distill_from"]) == ("all", str(runs["fast"] / "model.pt"))
     # step 2 trains only the fused phase: its branch phases are step 1's, byte for byte
     for f in ("rgb-final.pt", "depth-final.pt"):
         assert (runs["fine"] / "checkpoints" / f).read_bytes() == (runs["stride4"] / "checkpoints" / f).read_bytes()
@@ -52,10 +55,14 @@ def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tm
     assert head["model"]["refine.out.weight"].shape[1] == 8 and fast["model"]["refine.out.weight"].shape[1] == 16
     kept = [k for k in head["model"] if not k.startswith("refine.")]
     assert kept and all(torch.equal(head["model"][k], fast["model"][k]) for k in kept)
+    # step 5: every layer trains; the head keeps step 4's widths
+    final = _model(runs["joint"])
+    assert final["meta"]["spec"]["fine_width1"] == 8
+    assert not torch.equal(final["model"]["fusion.0.weight"], head["model"]["fusion.0.weight"])
     stamps = {s: (r / "model.pt").stat().st_mtime_ns for s, r in runs.items()}
     p = arborseg(*args, timeout=300, check=True)
     assert {s: (r / "model.pt").stat().st_mtime_ns for s, r in runs.items()} == stamps  # nothing retrained
-    assert "[1/4]" not in p.stdout
+    assert "[1/5]" not in p.stdout
 
 
 def test_recipe_errors_are_one_line(toy3, tmp_path):

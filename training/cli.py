@@ -43,7 +43,7 @@ def register_train(sub) -> None:
                                    "   |   arborseg train recipe --data DIR --out DIR [--without SPECIES]",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", help="run config (TOML), or the word 'experiment', or the word 'recipe' (the shipped "
-                                  "model's four training steps, resumable)")
+                                  "model's five training steps, resumable)")
     p.add_argument("experiment", nargs="?", help="with 'experiment': table2, table3, species or loso "
                                                    "(leave one species out)")
     p.add_argument("--resume", action="store_true", help="continue an existing run directory from its checkpoints")

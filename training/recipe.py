@@ -1,6 +1,6 @@
 """The shipped model's training recipe as one resumable command (`arborseg train recipe`).
 
-Four runs, each started from the one before (docs/results.md, "How the shipped model is trained"):
+Five runs, each started from the one before (docs/results.md, "How the shipped model is trained"):
 
 1. ``stride4``: the late-fusion network at output stride 4 (2 x EfficientNet-Lite0, the RGB one
    from ImageNet weights), the paper's asynchronous schedule: RGB net, depth net, then fused;
@@ -9,7 +9,8 @@ Four runs, each started from the one before (docs/results.md, "How the shipped m
 3. ``fast``: the fast edge model (RGB branch on the half-size image, depth branch on the
    quarter-size HHA, 1x1 fusion), every layer fine-tuned jointly from step 2's model;
 4. ``head``: the narrower full-resolution head trained alone on step 3's model, from the labels
-   and step 3's predictions.
+   and step 3's predictions;
+5. ``joint``: every layer of step 4's model fine-tuned jointly, still learning step 3's predictions.
 
 With ``without``, every step trains on the other species only (leave one species out): the
 recipe's model that has never seen that species. A finished step (its model.pt) is skipped; a
@@ -22,7 +23,7 @@ import time
 from pathlib import Path
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
-STEPS = ("stride4", "fine", "fast", "head")
+STEPS = ("stride4", "fine", "fast", "head", "joint")
 
 #: overrides of every step at each scale ("shipped": as the shipped model was trained)
 SCALES = {
@@ -41,7 +42,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 def step_configs(data: str, out: Path, species: list[str], without: str | None = None,
                  scale: str = "shipped", threads: int = 0, seed: int = 0, cache: str = "") -> list[tuple[str, dict]]:
-    """(step, config dict) of the four runs, in order; each names the model.pt it starts from."""
+    """(step, config dict) of the runs, in order; each names the model.pt it starts from."""
     from .config import load
 
     if scale not in SCALES:
@@ -66,6 +67,10 @@ def step_configs(data: str, out: Path, species: list[str], without: str | None =
         "fast": ("edge_fast.toml", {"model": {"init_from": model["fine"]}}),
         "head": ("edge_fast_head.toml", {"model": {"init_from": model["fast"]},
                                          "schedule": {"distill_from": model["fast"]}}),
+        "joint": ("edge_fast_head.toml", {"model": {"init_from": model["head"]},
+                                          "schedule": {"distill_from": model["fast"], "trainable": "all",
+                                                       "freeze_bn": True, "lr": 0.002, "epochs": 2,
+                                                       "lr_drop_epoch": 1}}),
     }
     out_cfgs = []
     for s in STEPS:
