@@ -16,14 +16,15 @@ def _free_port(kind=socket.SOCK_STREAM):
 
 @pytest.mark.slow
 def test_the_stats_say_how_many_frames_were_dropped_and_where(tmp_path):
-    p = arborseg("run", "--duration", "5", "--set", "synthetic.loop=true",
+    # the replay at 8x its recorded 30 Hz offers 240 frames/s, more than the chain takes on any machine
+    p = arborseg("run", "--duration", "5", "--set", "synthetic.loop=true", "--set", "synthetic.speed=8",
                  "--set", f'zenoh.listen=["tcp/127.0.0.1:{_free_port()}"]',
                  "--set", f'mavlink.url="udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"',
                  "--set", f'recorder.out="{tmp_path / "rec"}"', "--set", f'overlay.out="{tmp_path / "ov"}"',
                  timeout=120)
     assert p.returncode == 0, p.stderr
     total = next(l for l in p.stdout.splitlines() if l.startswith("total:"))
-    # the paced replay offers 30 frames/s; what the chain could not take was replaced by a newer frame
+    # what the chain could not take was replaced by a newer frame, and the stats line says where
     assert "(newest frame won at synthetic->cleanup" in total, total
     edges = {l.split(":")[0]: l for l in p.stdout.splitlines() if l.startswith("edge ")}
     assert "policy=latest capacity=1" in edges["edge synthetic->cleanup"]

@@ -416,7 +416,8 @@ def record_evaluation(bundle_dir: Path, report: dict, command: str, name: str = 
     old = meta.get("evaluation") if isinstance(meta.get("evaluation"), dict) else {}
     if name == "test":
         kept = {k: v for k, v in old.items() if isinstance(v, dict) and "total_accuracy_tree" in v}
-        meta["evaluation"] = dict(report, command=command, cpu=describe(), **kept)
+        # the data scored is the held-out test split, all of whose frames a bundle's evaluation reads
+        meta["evaluation"] = dict(report, command=command, cpu=describe(), **kept, split="test")
     else:
         summary = {k: report[k] for k in SUMMARY_KEYS if k in report}
         summary["merged_4class_total"] = report.get("merged_4class", {}).get("total_accuracy_tree")
