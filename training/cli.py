@@ -113,7 +113,7 @@ def _train(args) -> int:
 def _recipe(args) -> int:
     if args.experiment:
         return _fail(f"train recipe: unexpected argument {args.experiment!r} (the options are --data, --out, "
-                     f"--without, --scale, --threads)")
+                     f"--without, --scale, --threads, --cache)")
     if not args.data or not args.out:
         return _fail("train recipe: --data (instances 0-3 for training and a last one for validation of every "
                      "species) and --out (the runs' folder) are needed")

@@ -123,7 +123,8 @@ class ScheduleSection:
     freeze_bn: bool = False
     #: what trains: "all", or "fine_head": the full-resolution head alone (model.fine_head), every
     #: other layer keeping model.init_from's weights and BatchNorm statistics. A head whose widths
-    #: differ from the file's starts fresh, predicting exactly what the stride-4 classifier does.
+    #: or options differ from the file's starts fresh (a residual one then adds nothing yet to the
+    #: stride-4 classifier's logits).
     trainable: str = "all"
     #: a trained model to learn from besides the labels ("" = labels only): a run's model.pt, or
     #: the file of `arborseg recover`. The loss is (1 - distill_weight) x cross-entropy +
