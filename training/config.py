@@ -245,6 +245,16 @@ def _section(cls, data, name: str):
     return build_dataclass(name, cls, data)
 
 
+def merge_config(base: dict, over: dict) -> dict:
+    """A copy of config dict ``base`` with ``over`` laid on it, section by section and key by key."""
+    import copy
+
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = merge_config(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
 def from_dict(d: dict, where: str = "config") -> TrainConfig:
     sections = {f.name: f.type for f in dataclasses.fields(TrainConfig)}
     types = {"run": RunSection, "data": DataSection, "split": SplitConfig, "model": ModelSection,

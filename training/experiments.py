@@ -12,13 +12,13 @@ more epochs) for a GPU machine.
 """
 from __future__ import annotations
 
-import copy
 import itertools
 import json
 import random
 import time
 from pathlib import Path
 
+from .config import merge_config
 from .depth_encoding import CHANNELS
 
 # (paper row name, arch, schedule)
@@ -49,24 +49,14 @@ SCALES = {
 }
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, dict):
-            out[k] = _merge(out.get(k, {}), v)
-        else:
-            out[k] = v
-    return out
-
-
 def _run_cfg(name: str, arch: str, mode: str, classes: int, weighting: str, scale: dict, data: str, out: Path,
              seed: int, over: dict | None = None) -> dict:
     enc = {"rgb": "", "rgbd_early": "inverse_depth", "rgb_ha": "ha", "rgb_hha": "hha", "edge_lite": "hha"}[arch]
     d = {"run": {"name": name, "out": str(out / "runs"), "seed": seed},
          "data": {"root": data, "num_classes": classes, "depth_encoding": enc},
          "model": {"arch": arch}, "schedule": {"mode": mode, "weighting": weighting}}
-    d = _merge(d, {k: v for k, v in scale.items() if k in ("data", "model", "split", "schedule")})
-    return _merge(d, over or {})
+    d = merge_config(d, {k: v for k, v in scale.items() if k in ("data", "model", "split", "schedule")})
+    return merge_config(d, over or {})
 
 
 def grid(name: str, scale_name: str, data: str, out: Path, seed: int = 0, species: list[str] | None = None,

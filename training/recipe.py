@@ -33,17 +33,10 @@ SCALES = {
 }
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
-    for k, v in over.items():
-        out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) else v
-    return out
-
-
 def step_configs(data: str, out: Path, species: list[str], without: str | None = None,
                  scale: str = "shipped", threads: int = 0, seed: int = 0, cache: str = "") -> list[tuple[str, dict]]:
     """(step, config dict) of the runs, in order; each names the model.pt it starts from."""
-    from .config import load
+    from .config import load, merge_config
 
     if scale not in SCALES:
         raise ValueError(f"--scale: unknown {scale!r} for the recipe; choose one of {', '.join(SCALES)}")
@@ -55,13 +48,12 @@ def step_configs(data: str, out: Path, species: list[str], without: str | None =
     common = {"run": {"out": str(runs), "seed": seed, "threads": threads}, "data": {"root": data, "cache": cache}}
     if without:
         common["split"] = {"train_species": [s for s in species if s != without]}
-    common = _merge(common, SCALES[scale])
     model = {s: str(runs / name[s] / "model.pt") for s in STEPS}
     async_phases = {"schedule": {"weighting": "none", "val_frames": 120, "epochs_rgb": 3, "epochs_depth": 2}}
     steps = {
-        "stride4": ("edge_lite_async.toml", _merge(async_phases, {"schedule": {"epochs_fused": 5,
+        "stride4": ("edge_lite_async.toml", merge_config(async_phases, {"schedule": {"epochs_fused": 5,
                                                                                "lr_drop_epoch": 3}})),
-        "fine": ("edge_lite_async.toml", _merge(async_phases, {
+        "fine": ("edge_lite_async.toml", merge_config(async_phases, {
             "model": {"fine_head": True, "init_from": model["stride4"]},
             "schedule": {"epochs_fused": 3, "lr_drop_epoch": 2}})),
         "fast": ("edge_fast.toml", {"model": {"init_from": model["fine"]}}),
@@ -76,10 +68,10 @@ def step_configs(data: str, out: Path, species: list[str], without: str | None =
     for s in STEPS:
         file, over = steps[s]
         base = load(CONFIGS / file).to_dict()
-        cfg = _merge(_merge(base, common), over)
+        cfg = merge_config(merge_config(base, common), over)
         cfg["run"] = {**cfg["run"], "name": name[s]}
         if scale != "shipped":  # the scale's limits win over the step's own settings
-            cfg = _merge(cfg, SCALES[scale])
+            cfg = merge_config(cfg, SCALES[scale])
         out_cfgs.append((s, cfg))
     return out_cfgs
 

@@ -27,18 +27,12 @@ def add_arguments(p) -> None:
 
 def _feeds(bundle) -> dict:
     from ..infer.bundle import BundleError
-    from ..infer.selftest import load_probe
-    from ..infer.tensors import to_input
+    from ..infer.selftest import feeds, load_probe
 
     probe = load_probe(bundle)
     if probe is None:
         raise BundleError(f"{bundle.path}: no self-test probe (probe.npz) to time the network on")
-    feeds = {bundle.rgb.name: to_input(probe["rgb"], bundle.width, bundle.height, bundle.rgb.mean,
-                                       bundle.rgb.std, scale=bundle.rgb.scale)}
-    if bundle.depth is not None:
-        feeds[bundle.depth.name] = to_input(probe["depth"], bundle.width, bundle.height, bundle.depth.mean,
-                                            bundle.depth.std, nearest=True, scale=bundle.depth.scale)
-    return feeds
+    return feeds(bundle, probe["rgb"], probe.get("depth"))
 
 
 def run(args) -> dict:
