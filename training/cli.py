@@ -40,10 +40,12 @@ def register_train(sub) -> None:
     p = sub.add_parser("train", help="train a model from a TOML config, or run an experiment grid",
                        description="arborseg train CONFIG.toml [--resume]   |   "
                                    "arborseg train experiment table2|table3|species|loso --scale smoke|cpu|paper --data DIR"
-                                   "   |   arborseg train recipe --data DIR --out DIR [--without SPECIES]",
+                                   "   |   arborseg train recipe --data DIR --out DIR [--without SPECIES]"
+                                   "   |   arborseg train recipe-loso --out DIR --without SPECIES[,SPECIES...]",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", help="run config (TOML), or the word 'experiment', or the word 'recipe' (the shipped "
-                                  "model's five training steps, resumable)")
+                                  "model's five training steps, resumable), or 'recipe-loso' (the recipe on all "
+                                  "species and without each --without species, exported, scored: loso.json)")
     p.add_argument("experiment", nargs="?", help="with 'experiment': table2, table3, species or loso "
                                                    "(leave one species out)")
     p.add_argument("--resume", action="store_true", help="continue an existing run directory from its checkpoints")
@@ -52,9 +54,16 @@ def register_train(sub) -> None:
     p.add_argument("--scale", help="experiment scale: smoke (default), cpu or paper; recipe: shipped (default) "
                                    "or smoke")
     p.add_argument("--without", metavar="SPECIES", help="recipe: train on every species but this one "
-                                                        "(leave one species out)")
+                                                        "(leave one species out); recipe-loso: a comma-separated "
+                                                        "list, one left-out model each")
     p.add_argument("--threads", type=int, default=0, help="recipe: torch threads (0 = one per core)")
-    p.add_argument("--cache", default="", metavar="DIR", help="recipe: keep each frame's HHA here (data.cache)")
+    p.add_argument("--cache", default="", metavar="DIR", help="recipe: keep each frame's HHA here (data.cache; "
+                                                             "recipe-loso: default OUT/hha-cache)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="recipe: DataLoader processes per step (schedule.num_workers; default 0, recipe-loso 4; "
+                        "a GPU needs several)")
+    p.add_argument("--test", metavar="DIR", help="recipe-loso: the test split (with --data; neither: both are "
+                                                 "generated into --out)")
     p.add_argument("--data", help="experiment dataset (a recording or folder of recordings); 'toy' makes a tiny "
                                   "analytic one")
     p.add_argument("--out", help="experiment output folder (default runs/experiment-NAME-SCALE)")
@@ -83,6 +92,8 @@ def _train(args) -> int:
         return _experiment(args)
     if args.config == "recipe":
         return _recipe(args)
+    if args.config == "recipe-loso":
+        return _recipe_loso(args)
     from . import config as config_mod
 
     try:
@@ -113,7 +124,7 @@ def _train(args) -> int:
 def _recipe(args) -> int:
     if args.experiment:
         return _fail(f"train recipe: unexpected argument {args.experiment!r} (the options are --data, --out, "
-                     f"--without, --scale, --threads, --cache)")
+                     f"--without, --scale, --threads, --cache, --workers)")
     if not args.data or not args.out:
         return _fail("train recipe: --data (instances 0-3 for training and a last one for validation of every "
                      "species) and --out (the runs' folder) are needed")
@@ -123,9 +134,34 @@ def _recipe(args) -> int:
 
     try:
         body = run_recipe(args.data, args.out, args.without, args.scale or "shipped", args.threads, args.seed,
-                          progress=not args.no_progress, cache=args.cache)
+                          progress=not args.no_progress, cache=args.cache, workers=args.workers or 0)
     except ValueError as exc:
         return _fail(str(exc))
+    print(json.dumps(body))
+    return 0
+
+
+def _recipe_loso(args) -> int:
+    if args.experiment:
+        return _fail(f"train recipe-loso: unexpected argument {args.experiment!r} (the options are --out, --without, "
+                     f"--data, --test, --scale, --threads, --workers, --cache)")
+    if not args.out:
+        return _fail("train recipe-loso: --out (the job's folder: data, runs, bundles, reports) is needed")
+    from .recipe_loso import JobError, run_job
+
+    left_out = [s.strip() for s in (args.without or "").split(",") if s.strip()]
+    try:
+        body = run_job(args.out, left_out, args.data, args.test, args.scale or "shipped", args.threads,
+                       4 if args.workers is None else args.workers, cache=args.cache,
+                       progress=not args.no_progress)
+    except ValueError as exc:
+        return _fail(str(exc))
+    except JobError as exc:
+        from edge.cli.common import error
+
+        error(f"train recipe-loso: {exc}")
+        print(exc.tail, file=sys.stderr)
+        return 1
     print(json.dumps(body))
     return 0
 

@@ -191,6 +191,9 @@ class TrainConfig:
                              f"got {self.run.memory_format!r}")
         if self.run.threads < 0:
             raise ValueError(f"run.threads: expected >= 0 (0 = torch's default), got {self.run.threads}")
+        if self.schedule.num_workers < 0:
+            raise ValueError(f"schedule.num_workers: expected >= 0 (0 = load in the training process), "
+                             f"got {self.schedule.num_workers}")
         if self.data.width < 8 or self.data.height < 8:
             raise ValueError(f"data.width: frames must be at least 8x8, got {self.data.width}x{self.data.height}")
         if self.depth_encoding and self.depth_encoding not in ENCODERS:

@@ -34,7 +34,8 @@ SCALES = {
 
 
 def step_configs(data: str, out: Path, species: list[str], without: str | None = None,
-                 scale: str = "shipped", threads: int = 0, seed: int = 0, cache: str = "") -> list[tuple[str, dict]]:
+                 scale: str = "shipped", threads: int = 0, seed: int = 0, cache: str = "",
+                 workers: int = 0) -> list[tuple[str, dict]]:
     """(step, config dict) of the runs, in order; each names the model.pt it starts from."""
     from .config import load, merge_config
 
@@ -45,7 +46,8 @@ def step_configs(data: str, out: Path, species: list[str], without: str | None =
     suffix = f"-without-{without}" if without else ""
     runs = out / "runs"
     name = {s: f"recipe-{s}{suffix}" for s in STEPS}
-    common = {"run": {"out": str(runs), "seed": seed, "threads": threads}, "data": {"root": data, "cache": cache}}
+    common = {"run": {"out": str(runs), "seed": seed, "threads": threads}, "data": {"root": data, "cache": cache},
+              "schedule": {"num_workers": workers}}
     if without:
         common["split"] = {"train_species": [s for s in species if s != without]}
     model = {s: str(runs / name[s] / "model.pt") for s in STEPS}
@@ -88,7 +90,8 @@ def _carry_branch_phases(src: Path, dst: Path) -> None:
 
 
 def run_recipe(data: str, out: str | Path, without: str | None = None, scale: str = "shipped",
-               threads: int = 0, seed: int = 0, progress: bool = True, cache: str = "") -> dict:
+               threads: int = 0, seed: int = 0, progress: bool = True, cache: str = "",
+               workers: int = 0) -> dict:
     """Train the steps not yet finished; returns each step's run directory and validation total."""
     import json
 
@@ -101,7 +104,7 @@ def run_recipe(data: str, out: str | Path, without: str | None = None, scale: st
     species = sorted({r.species for r in refs})
     done = {}
     t0 = time.monotonic()
-    for i, (step, d) in enumerate(step_configs(data, out, species, without, scale, threads, seed, cache), 1):
+    for i, (step, d) in enumerate(step_configs(data, out, species, without, scale, threads, seed, cache, workers), 1):
         cfg = from_dict(d, f"recipe step {step}")
         run_dir = Path(cfg.run.out) / cfg.run.name
         if not (run_dir / "model.pt").exists():

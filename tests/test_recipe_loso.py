@@ -1,0 +1,106 @@
+"""`arborseg train recipe-loso`: the shipped recipe on all species and without one, side by side,
+each exported INT8 and scored on a test split through the default graph, summarised in loso.json."""
+from __future__ import annotations
+
+import json
+import tomllib
+
+import pytest
+
+pytest.importorskip("torch")
+
+from conftest import arborseg  # noqa: E402
+
+from training.recipe_loso import JobError, summarise  # noqa: E402
+
+
+def _report(groups: dict[str, tuple[float, float]]) -> dict:
+    return {"total_accuracy_tree": 0.5, "groups": {g: {"total_accuracy_tree": a, "merged_4class_total": b}
+                                                   for g, (a, b) in groups.items()}}
+
+
+def test_summary_compares_each_left_out_species_with_the_model_trained_on_all():
+    reports = {"all": _report({"oak": (0.80, 0.90), "elm": (0.70, 0.75)}),
+               "oak": _report({"oak": (0.74, 0.88), "elm": (0.72, 0.76)}),
+               "elm": _report({"oak": (0.81, 0.90), "elm": (0.71, 0.70)})}
+    body = summarise(reports, ["oak", "elm"])
+    assert body["species"]["oak"] == {"trained_on_all": 0.80, "left_out": 0.74, "trained_on_all_4class": 0.90,
+                                      "left_out_4class": 0.88, "points": -6.0, "points_4class": -2.0}
+    assert (body["species"]["elm"]["points"], body["species"]["elm"]["points_4class"]) == (1.0, -5.0)
+    assert body["mean_points"] == pytest.approx({"points": -2.5, "points_4class": -3.5})
+    with pytest.raises(JobError, match="no test group 'ash'.*elm, oak"):
+        summarise(reports, ["ash"])
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path):
+    for args, msg in [((), "--out"), (("--out", tmp_path), "--without"),
+                      (("--out", tmp_path, "--without", "x", "--data", tmp_path), "--data and --test go together"),
+                      (("--out", tmp_path, "--without", "x", "--scale", "huge"), "--scale: unknown 'huge'")]:
+        p = arborseg("train", "recipe-loso", *args)
+        assert p.returncode == 2, (args, p.stderr)
+        assert len(p.stderr.strip().splitlines()) == 1 and msg in p.stderr, p.stderr
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """Three toy species, instances 0 (training) and 1 (validation); the test split links instance 1
+    of each as a folder of recordings."""
+    from training.toydata import make_toy_dataset
+
+    root = tmp_path_factory.mktemp("loso")
+    make_toy_dataset(root / "data", species=3, instances=2, frames=3, width=48, height=40)
+    test = root / "test"
+    test.mkdir()
+    for s in range(3):
+        (test / f"species{s}_inst1").symlink_to(root / "data" / f"species{s}" / "inst1")
+    return root / "data", test
+
+
+@pytest.mark.slow
+def test_job_trains_exports_scores_and_resumes_as_done(toy, tmp_path):
+    data, test = toy
+    out = tmp_path / "job"
+    args = ("train", "recipe-loso", "--out", out, "--without", "species0", "--data", data, "--test", test,
+            "--scale", "smoke", "--threads", "1", "--workers", "0", "--no-progress")
+    p = arborseg("train", "recipe-loso", "--out", out, "--without", "species9", "--data", data, "--test", test)
+    assert p.returncode == 2 and "--without: species9 not among the species" in p.stderr, p.stderr
+    body = json.loads(arborseg(*args, timeout=900, check=True).stdout.strip().splitlines()[-1])
+    runs = out / "loso-recipe" / "runs"
+    assert set(body["training_seconds"]) == {"all", "species0"}
+    assert tomllib.loads((runs / "recipe-joint-without-species0" / "config.toml").read_text())["split"][
+        "train_species"] == ["species1", "species2"]
+    assert "train_species" not in tomllib.loads((runs / "recipe-joint" / "config.toml").read_text()).get("split", {})
+    reports = {w: json.loads((out / "reports" / f"test-{w}.json").read_text()) for w in ("all", "species0")}
+    for w, rep in reports.items():
+        bundle = json.loads((out / "bundles" / w / "model.json").read_text())
+        assert bundle["precision"] == "int8", w
+        assert set(rep["groups"]) == {"species0", "species1", "species2"}, w
+        assert rep["images"] == 9 and all(g["pixels"] == 3 * 48 * 40 for g in rep["groups"].values()), w
+    row = body["species"]["species0"]
+    assert row["left_out"] == reports["species0"]["groups"]["species0"]["total_accuracy_tree"]
+    assert row["trained_on_all"] == reports["all"]["groups"]["species0"]["total_accuracy_tree"]
+    assert row["left_out_4class"] == reports["species0"]["groups"]["species0"]["merged_4class_total"]
+    assert json.loads((out / "loso.json").read_text()) == body
+    # the two bundles are different networks: the left-out one never trained on species0
+    assert (out / "bundles" / "all" / "model.onnx").read_bytes() != (out / "bundles" / "species0" / "model.onnx").read_bytes()
+    # run again: nothing is trained, exported or scored anew
+    before = {f: f.stat().st_mtime_ns for f in (out / "reports").iterdir()} | {
+        f: f.stat().st_mtime_ns for f in (out / "bundles").rglob("model.onnx")}
+    again = json.loads(arborseg(*args, timeout=300, check=True).stdout.strip().splitlines()[-1])
+    assert again["training_seconds"] == {} and again["species"] == body["species"]
+    assert {f: f.stat().st_mtime_ns for f in before} == before
+
+
+@pytest.mark.slow
+def test_a_failing_recipe_stops_the_job_with_its_log(toy, tmp_path):
+    data, test = toy
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    p = arborseg("train", "recipe-loso", "--out", tmp_path / "job", "--without", "species1", "--data", data,
+                 "--test", test, "--scale", "smoke", "--threads", "1", "--cache", blocker / "cache", "--no-progress",
+                 timeout=300)
+    assert p.returncode == 1, p.stderr
+    first = p.stderr.splitlines()[0]
+    assert first.startswith("arborseg: error: train recipe-loso: recipe all: exit") and "recipe-all.log" in first
+    assert "recipe species1: exit" in first
+    assert not (tmp_path / "job" / "loso.json").exists() and not (tmp_path / "job" / "bundles").exists()

@@ -1,0 +1,185 @@
+"""The shipped recipe's leave-one-species-out rows end to end, as one resumable job
+(`arborseg train recipe-loso`), sized for a machine with a GPU and many cores:
+
+1. the data, unless given: sim-v2 at 256x212, instances 00-03 and 05 (training, validation) and
+   04 (test) of every species, as docs/results.md generates it;
+2. `arborseg train recipe` on all species and without each named species, the runs side by side
+   (one process each; on a GPU they share it);
+3. each run's final model exported as the shipped bundle is (static INT8);
+4. each bundle scored on the test split through the default graph (`arborseg eval BUNDLE --json`);
+5. ``loso.json``: for each left-out species, its test accuracy from the model that never saw it
+   against the one trained on all species (the in-species figure of the same recipe).
+
+Every part that exists is kept (finished data, finished recipe steps, bundles, reports), so the
+job is run again until it is done. The commands are the project's CLI, run with this Python.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+#: what each scale generates, trains and accepts: "smoke" checks the plumbing in seconds
+SCALES = {
+    "shipped": {"size": "256x212", "frames": 120, "val_frames": 40, "max_int8_drop": None},
+    "smoke": {"size": "64x52", "frames": 2, "val_frames": 2, "max_int8_drop": "1"},
+}
+ALL = "all"
+
+
+class JobError(RuntimeError):
+    """A step of the job failed: the message names it and its log; ``tail`` holds the log's last lines."""
+
+    def __init__(self, msg: str, tail: str = "") -> None:
+        super().__init__(msg)
+        self.tail = tail
+
+
+def cli(*args) -> list[str]:
+    return [sys.executable, "-m", "edge.cli.main", *map(str, args)]
+
+
+def _run(cmd: list[str], log: Path, what: str) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("ab") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+    if rc:
+        raise JobError(f"{what}: exit {rc} (log {log})", _tail(log))
+
+
+def _tail(log: Path, lines: int = 15) -> str:
+    try:
+        return "\n".join(log.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def generate_data(out: Path, scale: str, workers: int) -> tuple[Path, Path]:
+    """sim-v2's training+validation and test folders under OUT/data (each made once)."""
+    sc = SCALES[scale]
+    data = out / "data"
+    trainval, test = data / "sim-v2-trainval", data / "sim-v2-test"
+    parts = [(trainval, "0-3", sc["frames"], "trainval"), (trainval, "5-5", sc["val_frames"], "val"),
+             (test, "4-4", sc["frames"], "test")]
+    for folder, instances, frames, name in parts:
+        done = data / f".{name}.done"
+        if done.exists():
+            continue
+        _run(cli("sim", "generate", "--species", "all", "--instances", instances, "--frames", frames,
+                 "--size", sc["size"], "--workers", workers, "--seed", 0, "--out", folder),
+             out / "logs" / f"generate-{name}.log", f"sim generate ({name})")
+        done.write_text("")
+    return trainval, test
+
+
+def run_name(who: str) -> str:
+    return "recipe-joint" if who == ALL else f"recipe-joint-without-{who}"
+
+
+def train_all(trainval: Path, out: Path, who: list[str], scale: str, threads: int, workers: int,
+              cache: Path, progress: bool) -> dict[str, float]:
+    """The recipe for each entry of WHO (ALL or a species to leave out), side by side; seconds each."""
+    started: dict[str, tuple[subprocess.Popen, Path, float]] = {}
+    for w in who:
+        if (out / "loso-recipe" / "runs" / run_name(w) / "model.pt").exists():
+            continue
+        cmd = cli("train", "recipe", "--data", trainval, "--out", out / "loso-recipe", "--scale", scale,
+                  "--threads", threads, "--workers", workers, "--cache", cache, "--no-progress",
+                  *(() if w == ALL else ("--without", w)))
+        log = out / "logs" / f"recipe-{w}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        f = log.open("ab")
+        started[w] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT), log, time.monotonic())
+        f.close()
+        if progress:
+            print(f"recipe-loso: training {w} (log {log})", flush=True)
+    seconds, failed = {}, []
+    for w, (proc, log, t0) in started.items():
+        if proc.wait():
+            failed.append((f"recipe {w}: exit {proc.returncode} (log {log})", _tail(log)))
+        seconds[w] = round(time.monotonic() - t0, 1)
+        if progress:
+            print(f"recipe-loso: {w} {'failed' if proc.returncode else 'trained'} in {seconds[w]:.0f} s", flush=True)
+    if failed:
+        raise JobError("; ".join(m for m, _ in failed), "\n".join(t for _, t in failed))
+    return seconds
+
+
+def export_and_score(test: Path, out: Path, who: list[str], scale: str) -> dict[str, dict]:
+    """Each run's INT8 bundle (made once) and its report on the test split (made once)."""
+    reports = {}
+    for w in who:
+        bundle = out / "bundles" / w
+        if not (bundle / "model.json").exists():
+            extra = () if SCALES[scale]["max_int8_drop"] is None else ("--max-int8-drop", SCALES[scale]["max_int8_drop"])
+            _run(cli("export", out / "loso-recipe" / "runs" / run_name(w), "--out", bundle, "--precision", "int8",
+                     *extra), out / "logs" / f"export-{w}.log", f"export {w}")
+        report = out / "reports" / f"test-{w}.json"
+        if not report.exists():
+            report.parent.mkdir(parents=True, exist_ok=True)
+            _run(cli("eval", bundle, "--data", test, "--json", "--out", report), out / "logs" / f"eval-{w}.log",
+                 f"eval {w}")
+        reports[w] = json.loads(report.read_text())
+    return reports
+
+
+def summarise(reports: dict[str, dict], left_out: list[str]) -> dict:
+    """Per left-out species: its test group's totals (6 and 4 classes) from the model without it
+    and from the model trained on all species, and the difference in points."""
+    rows = {}
+    for s in left_out:
+        try:
+            kept, out = reports[ALL]["groups"][s], reports[s]["groups"][s]
+        except KeyError:
+            raise JobError(f"no test group {s!r} in the reports (the test split's species: "
+                           f"{', '.join(sorted(reports[ALL].get('groups', {})))})") from None
+        row = {"trained_on_all": kept["total_accuracy_tree"], "left_out": out["total_accuracy_tree"],
+               "trained_on_all_4class": kept["merged_4class_total"], "left_out_4class": out["merged_4class_total"]}
+        row["points"] = round(100 * (row["left_out"] - row["trained_on_all"]), 2)
+        row["points_4class"] = round(100 * (row["left_out_4class"] - row["trained_on_all_4class"]), 2)
+        rows[s] = row
+    mean = {k: sum(r[k] for r in rows.values()) / len(rows) for k in ("points", "points_4class")} if rows else {}
+    return {"species": rows, "mean_points": mean,
+            "test_total": {w: r["total_accuracy_tree"] for w, r in reports.items()}}
+
+
+def run_job(out: str | Path, left_out: list[str], data: str | None = None, test: str | None = None,
+            scale: str = "shipped", threads: int = 0, workers: int = 4, gen_workers: int = 0,
+            cache: str = "", progress: bool = True) -> dict:
+    import os
+
+    from edge.atomic import atomic_write
+
+    from .data import index_frames
+
+    if scale not in SCALES:
+        raise ValueError(f"--scale: unknown {scale!r} for recipe-loso; choose one of {', '.join(SCALES)}")
+    if not left_out:
+        raise ValueError("--without: name the species to leave out (comma-separated)")
+    if (data is None) != (test is None):
+        raise ValueError("--data and --test go together (training+validation and test folders); "
+                         "give both, or neither to generate them")
+    out = Path(out)
+    t0 = time.monotonic()
+    if data is None:
+        trainval, test_dir = generate_data(out, scale, gen_workers or os.cpu_count() or 1)
+    else:
+        trainval, test_dir = Path(data), Path(test)
+        for flag, p in (("--data", trainval), ("--test", test_dir)):
+            if not p.is_dir():
+                raise ValueError(f"{flag}: {p} is not a folder")
+    species = sorted({r.species for r in index_frames(trainval)[0]})
+    unknown = [s for s in left_out if s not in species]
+    if unknown:
+        raise ValueError(f"--without: {', '.join(unknown)} not among the species of {trainval} ({', '.join(species)})")
+    who = [ALL, *left_out]
+    seconds = train_all(trainval, out, who, scale, threads, workers, Path(cache) if cache else out / "hha-cache",
+                        progress)
+    reports = export_and_score(test_dir, out, who, scale)
+    body = summarise(reports, left_out) | {"scale": scale, "training_seconds": seconds,
+                                           "seconds": round(time.monotonic() - t0, 1),
+                                           "data": str(trainval), "test": str(test_dir)}
+    atomic_write(out / "loso.json", json.dumps(body, indent=1))
+    return body
