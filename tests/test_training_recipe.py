@@ -73,3 +73,29 @@ def test_recipe_errors_are_one_line(toy3, tmp_path):
     assert p.returncode == 2 and "--out" in p.stderr
     p = arborseg("train", "recipe", "--data", toy3, "--out", tmp_path, "--scale", "cpu", timeout=60)
     assert p.returncode == 2 and "--scale: unknown 'cpu' for the recipe" in p.stderr
+
+
+def test_the_wheel_carries_every_config_the_recipe_reads(tmp_path):
+    """A non-editable install (a wheel on a GPU machine) runs the recipe from its own copy of training/configs."""
+    import subprocess
+    import sys
+    import zipfile
+    from pathlib import Path
+
+    import shutil
+
+    from training.recipe import CONFIGS
+
+    root = Path(__file__).resolve().parents[1]
+    # built from a copy of the sources: a build/ folder left in the checkout would carry stale files
+    src = tmp_path / "src"
+    skip_top = {".git", ".venv", "build", "arborseg.egg-info", ".whl", "data", "models", "docs", "tests"}
+    shutil.copytree(root, src, ignore=lambda d, names: [n for n in names if n == "__pycache__" or (
+        Path(d) == root and n in skip_top)])
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path),
+                    str(src)], check=True, capture_output=True, timeout=300)
+    (wheel,) = tmp_path.glob("arborseg-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    wanted = {f"training/configs/{f.name}" for f in CONFIGS.glob("*.toml")}
+    assert {"training/configs/edge_lite_async.toml", "training/configs/edge_fast_head.toml"} <= wanted
+    assert wanted <= names, sorted(wanted - names)
