@@ -104,3 +104,52 @@ def test_a_failing_recipe_stops_the_job_with_its_log(toy, tmp_path):
     assert first.startswith("arborseg: error: train recipe-loso: recipe all: exit") and "recipe-all.log" in first
     assert "recipe species1: exit" in first
     assert not (tmp_path / "job" / "loso.json").exists() and not (tmp_path / "job" / "bundles").exists()
+
+
+def _processes_naming(text: str, parent: int | None = None) -> list[int]:
+    """Processes whose command line holds TEXT (only PARENT's children, if given: a child forked to run
+    git inherits its parent's command line until it execs)."""
+    from pathlib import Path
+
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace") and (
+                        parent is None or int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == parent):
+                    pids.append(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return pids
+
+
+@pytest.mark.slow
+def test_stopping_the_job_stops_its_recipes(toy, tmp_path):
+    """A second job must never train beside a first one's orphans: SIGTERM ends the recipes too."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT, Lines
+
+    data, test = toy
+    out = tmp_path / "job"
+    proc = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "train", "recipe-loso", "--out", str(out),
+                             "--without", "species0", "--data", str(data), "--test", str(test), "--scale", "smoke",
+                             "--threads", "1", "--workers", "0"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        Lines(proc.stdout).wait_for(lambda line: "training species0" in line, timeout=120)
+        recipes = _processes_naming(f"--out {out / 'loso-recipe'}", parent=proc.pid)
+        assert len(recipes) == 2, [open(f"/proc/{p}/cmdline", "rb").read() for p in recipes]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 130
+        deadline = time.monotonic() + 10
+        while _processes_naming(f"--out {out / 'loso-recipe'}") and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _processes_naming(f"--out {out / 'loso-recipe'}") == []
+        assert not (out / "loso.json").exists()
+    finally:
+        proc.kill()
+        proc.wait()

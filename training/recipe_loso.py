@@ -37,7 +37,8 @@ class JobError(RuntimeError):
         self.tail = tail
 
 
-def cli(*args) -> list[str]:
+def arborseg_command(*args) -> list[str]:
+    """The project's CLI with this Python (where a wheel was installed with --target, it finds it too)."""
     return [sys.executable, "-m", "edge.cli.main", *map(str, args)]
 
 
@@ -67,59 +68,80 @@ def generate_data(out: Path, scale: str, workers: int) -> tuple[Path, Path]:
         done = data / f".{name}.done"
         if done.exists():
             continue
-        _run(cli("sim", "generate", "--species", "all", "--instances", instances, "--frames", frames,
+        _run(arborseg_command("sim", "generate", "--species", "all", "--instances", instances, "--frames", frames,
                  "--size", sc["size"], "--workers", workers, "--seed", 0, "--out", folder),
              out / "logs" / f"generate-{name}.log", f"sim generate ({name})")
         done.write_text("")
     return trainval, test
 
 
-def run_name(who: str) -> str:
-    return "recipe-joint" if who == ALL else f"recipe-joint-without-{who}"
+def run_name(model: str) -> str:
+    """The recipe's last run for MODEL (ALL, or the species it leaves out)."""
+    return "recipe-joint" if model == ALL else f"recipe-joint-without-{model}"
 
 
-def train_all(trainval: Path, out: Path, who: list[str], scale: str, threads: int, workers: int,
+def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads: int, workers: int,
               cache: Path, progress: bool) -> dict[str, float]:
-    """The recipe for each entry of WHO (ALL or a species to leave out), side by side; seconds each."""
-    started: dict[str, tuple[subprocess.Popen, Path, float]] = {}
-    for w in who:
-        if (out / "loso-recipe" / "runs" / run_name(w) / "model.pt").exists():
-            continue
-        cmd = cli("train", "recipe", "--data", trainval, "--out", out / "loso-recipe", "--scale", scale,
-                  "--threads", threads, "--workers", workers, "--cache", cache, "--no-progress",
-                  *(() if w == ALL else ("--without", w)))
-        log = out / "logs" / f"recipe-{w}.log"
-        log.parent.mkdir(parents=True, exist_ok=True)
-        f = log.open("ab")
-        started[w] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT), log, time.monotonic())
-        f.close()
-        if progress:
-            print(f"recipe-loso: training {w} (log {log})", flush=True)
+    """The recipe for each of MODELS (ALL or a species to leave out), side by side; the seconds of each
+    one trained now. Each failure is reported as it happens; the others train on (their work is kept). A
+    stop of the job (a signal, Ctrl-C) stops every recipe, so a second job never trains beside a first."""
+    import signal
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    running: dict[str, tuple[subprocess.Popen, Path, float]] = {}
     seconds, failed = {}, []
-    for w, (proc, log, t0) in started.items():
-        if proc.wait():
-            failed.append((f"recipe {w}: exit {proc.returncode} (log {log})", _tail(log)))
-        seconds[w] = round(time.monotonic() - t0, 1)
-        if progress:
-            print(f"recipe-loso: {w} {'failed' if proc.returncode else 'trained'} in {seconds[w]:.0f} s", flush=True)
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        for m in models:
+            if (out / "loso-recipe" / "runs" / run_name(m) / "model.pt").exists():
+                continue
+            cmd = arborseg_command("train", "recipe", "--data", trainval, "--out", out / "loso-recipe",
+                                   "--scale", scale, "--threads", threads, "--workers", workers, "--cache", cache,
+                                   "--no-progress", *(() if m == ALL else ("--without", m)))
+            log = out / "logs" / f"recipe-{m}.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            with log.open("ab") as f:
+                running[m] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT), log, time.monotonic())
+            if progress:
+                print(f"recipe-loso: training {m} (log {log})", flush=True)
+        while running:
+            time.sleep(1)
+            for m, (proc, log, t0) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                del running[m]
+                seconds[m] = round(time.monotonic() - t0, 1)
+                if proc.returncode:
+                    failed.append((f"recipe {m}: exit {proc.returncode} (log {log})", _tail(log)))
+                if progress:
+                    print(f"recipe-loso: {m} {'failed' if proc.returncode else 'trained'} in {seconds[m]:.0f} s",
+                          flush=True)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        for proc, _, _ in running.values():
+            proc.terminate()
+        for proc, _, _ in running.values():
+            proc.wait()
     if failed:
         raise JobError("; ".join(m for m, _ in failed), "\n".join(t for _, t in failed))
     return seconds
 
 
-def export_and_score(test: Path, out: Path, who: list[str], scale: str) -> dict[str, dict]:
+def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> dict[str, dict]:
     """Each run's INT8 bundle (made once) and its report on the test split (made once)."""
     reports = {}
-    for w in who:
+    for w in models:
         bundle = out / "bundles" / w
         if not (bundle / "model.json").exists():
             extra = () if SCALES[scale]["max_int8_drop"] is None else ("--max-int8-drop", SCALES[scale]["max_int8_drop"])
-            _run(cli("export", out / "loso-recipe" / "runs" / run_name(w), "--out", bundle, "--precision", "int8",
+            _run(arborseg_command("export", out / "loso-recipe" / "runs" / run_name(w), "--out", bundle, "--precision", "int8",
                      *extra), out / "logs" / f"export-{w}.log", f"export {w}")
         report = out / "reports" / f"test-{w}.json"
         if not report.exists():
             report.parent.mkdir(parents=True, exist_ok=True)
-            _run(cli("eval", bundle, "--data", test, "--json", "--out", report), out / "logs" / f"eval-{w}.log",
+            _run(arborseg_command("eval", bundle, "--data", test, "--json", "--out", report), out / "logs" / f"eval-{w}.log",
                  f"eval {w}")
         reports[w] = json.loads(report.read_text())
     return reports
@@ -174,10 +196,10 @@ def run_job(out: str | Path, left_out: list[str], data: str | None = None, test:
     unknown = [s for s in left_out if s not in species]
     if unknown:
         raise ValueError(f"--without: {', '.join(unknown)} not among the species of {trainval} ({', '.join(species)})")
-    who = [ALL, *left_out]
-    seconds = train_all(trainval, out, who, scale, threads, workers, Path(cache) if cache else out / "hha-cache",
+    models = [ALL, *left_out]
+    seconds = train_all(trainval, out, models, scale, threads, workers, Path(cache) if cache else out / "hha-cache",
                         progress)
-    reports = export_and_score(test_dir, out, who, scale)
+    reports = export_and_score(test_dir, out, models, scale)
     body = summarise(reports, left_out) | {"scale": scale, "training_seconds": seconds,
                                            "seconds": round(time.monotonic() - t0, 1),
                                            "data": str(trainval), "test": str(test_dir)}
