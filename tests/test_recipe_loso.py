@@ -60,7 +60,8 @@ def toy(tmp_path_factory):
 def test_job_trains_exports_scores_and_resumes_as_done(toy, tmp_path):
     data, test = toy
     out = tmp_path / "job"
-    args = ("train", "recipe-loso", "--out", out, "--without", "species0", "--data", data, "--test", test,
+    # a species named twice is one run (two would train into one run folder at once)
+    args = ("train", "recipe-loso", "--out", out, "--without", "species0,species0", "--data", data, "--test", test,
             "--scale", "smoke", "--threads", "1", "--workers", "0", "--no-progress")
     p = arborseg("train", "recipe-loso", "--out", out, "--without", "species9", "--data", data, "--test", test)
     assert p.returncode == 2 and "--without: species9 not among the species" in p.stderr, p.stderr
@@ -82,7 +83,8 @@ def test_job_trains_exports_scores_and_resumes_as_done(toy, tmp_path):
     assert row["left_out_4class"] == reports["species0"]["groups"]["species0"]["merged_4class_total"]
     assert json.loads((out / "loso.json").read_text()) == body
     # the two bundles are different networks: the left-out one never trained on species0
-    assert (out / "bundles" / "all" / "model.onnx").read_bytes() != (out / "bundles" / "species0" / "model.onnx").read_bytes()
+    bundles = out / "bundles"
+    assert (bundles / "all" / "model.onnx").read_bytes() != (bundles / "species0" / "model.onnx").read_bytes()
     # run again: nothing is trained, exported or scored anew
     before = {f: f.stat().st_mtime_ns for f in (out / "reports").iterdir()} | {
         f: f.stat().st_mtime_ns for f in (out / "bundles").rglob("model.onnx")}

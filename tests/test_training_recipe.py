@@ -92,8 +92,8 @@ def test_the_wheel_carries_every_config_the_recipe_reads(tmp_path):
     skip_top = {".git", ".venv", "build", "arborseg.egg-info", ".whl", "data", "models", "docs", "tests"}
     shutil.copytree(root, src, ignore=lambda d, names: [n for n in names if n == "__pycache__" or (
         Path(d) == root and n in skip_top)])
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path),
-                    str(src)], check=True, capture_output=True, timeout=300)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
+                    str(tmp_path), str(src)], check=True, capture_output=True, timeout=300)
     (wheel,) = tmp_path.glob("arborseg-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     wanted = {f"training/configs/{f.name}" for f in CONFIGS.glob("*.toml")}

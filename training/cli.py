@@ -143,8 +143,8 @@ def _recipe(args) -> int:
 
 def _recipe_loso(args) -> int:
     if args.experiment:
-        return _fail(f"train recipe-loso: unexpected argument {args.experiment!r} (the options are --out, --without, "
-                     f"--data, --test, --scale, --threads, --workers, --cache)")
+        return _fail(f"train recipe-loso: unexpected argument {args.experiment!r} (the options are --out, "
+                     f"--without, --data, --test, --scale, --threads, --workers, --cache)")
     if not args.out:
         return _fail("train recipe-loso: --out (the job's folder: data, runs, bundles, reports) is needed")
     from .recipe_loso import JobError, run_job

@@ -69,7 +69,7 @@ def generate_data(out: Path, scale: str, workers: int) -> tuple[Path, Path]:
         if done.exists():
             continue
         _run(arborseg_command("sim", "generate", "--species", "all", "--instances", instances, "--frames", frames,
-                 "--size", sc["size"], "--workers", workers, "--seed", 0, "--out", folder),
+                              "--size", sc["size"], "--workers", workers, "--seed", 0, "--out", folder),
              out / "logs" / f"generate-{name}.log", f"sim generate ({name})")
         done.write_text("")
     return trainval, test
@@ -131,19 +131,20 @@ def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads:
 
 def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> dict[str, dict]:
     """Each run's INT8 bundle (made once) and its report on the test split (made once)."""
+    drop = SCALES[scale]["max_int8_drop"]
     reports = {}
-    for w in models:
-        bundle = out / "bundles" / w
+    for m in models:
+        bundle = out / "bundles" / m
         if not (bundle / "model.json").exists():
-            extra = () if SCALES[scale]["max_int8_drop"] is None else ("--max-int8-drop", SCALES[scale]["max_int8_drop"])
-            _run(arborseg_command("export", out / "loso-recipe" / "runs" / run_name(w), "--out", bundle, "--precision", "int8",
-                     *extra), out / "logs" / f"export-{w}.log", f"export {w}")
-        report = out / "reports" / f"test-{w}.json"
+            _run(arborseg_command("export", out / "loso-recipe" / "runs" / run_name(m), "--out", bundle,
+                                  "--precision", "int8", *(() if drop is None else ("--max-int8-drop", drop))),
+                 out / "logs" / f"export-{m}.log", f"export {m}")
+        report = out / "reports" / f"test-{m}.json"
         if not report.exists():
             report.parent.mkdir(parents=True, exist_ok=True)
-            _run(arborseg_command("eval", bundle, "--data", test, "--json", "--out", report), out / "logs" / f"eval-{w}.log",
-                 f"eval {w}")
-        reports[w] = json.loads(report.read_text())
+            _run(arborseg_command("eval", bundle, "--data", test, "--json", "--out", report),
+                 out / "logs" / f"eval-{m}.log", f"eval {m}")
+        reports[m] = json.loads(report.read_text())
     return reports
 
 
@@ -164,7 +165,7 @@ def summarise(reports: dict[str, dict], left_out: list[str]) -> dict:
         rows[s] = row
     mean = {k: sum(r[k] for r in rows.values()) / len(rows) for k in ("points", "points_4class")} if rows else {}
     return {"species": rows, "mean_points": mean,
-            "test_total": {w: r["total_accuracy_tree"] for w, r in reports.items()}}
+            "test_total": {m: r["total_accuracy_tree"] for m, r in reports.items()}}
 
 
 def run_job(out: str | Path, left_out: list[str], data: str | None = None, test: str | None = None,
@@ -178,6 +179,7 @@ def run_job(out: str | Path, left_out: list[str], data: str | None = None, test:
 
     if scale not in SCALES:
         raise ValueError(f"--scale: unknown {scale!r} for recipe-loso; choose one of {', '.join(SCALES)}")
+    left_out = list(dict.fromkeys(left_out))  # one run per species, never two on one run folder
     if not left_out:
         raise ValueError("--without: name the species to leave out (comma-separated)")
     if (data is None) != (test is None):
