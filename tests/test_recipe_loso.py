@@ -103,8 +103,12 @@ def test_a_failing_recipe_stops_the_job_with_its_log(toy, tmp_path):
                  timeout=300)
     assert p.returncode == 1, p.stderr
     first = p.stderr.splitlines()[0]
-    assert first.startswith("arborseg: error: train recipe-loso: recipe all: exit") and "recipe-all.log" in first
-    assert "recipe species1: exit" in first
+    assert first.startswith("arborseg: error: train recipe-loso: recipe "), first
+    # both recipes failed, each named with its log (in the order they ended)
+    assert "recipe all: exit 2 (log " in first and "recipe-all.log" in first, first
+    assert "recipe species1: exit 2 (log " in first and "recipe-species1.log" in first, first
+    # then the logs' last lines: the recipes' own one-line reason
+    assert p.stderr.count(f"arborseg: error: data.cache: cannot keep the cache in {blocker / 'cache'}") == 2
     assert not (tmp_path / "job" / "loso.json").exists() and not (tmp_path / "job" / "bundles").exists()
 
 

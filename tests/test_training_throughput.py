@@ -132,6 +132,13 @@ def _toy_copy(tmp_path):
     return make_toy_dataset(tmp_path / "data", species=1, instances=2, frames=2)
 
 
+def test_a_cache_that_cannot_be_made_is_a_data_cache_error(tmp_path):
+    _, readers = index_frames(_toy_copy(tmp_path))
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match=r"^data\.cache: cannot keep the cache in .*file/cache: Not a directory"):
+        DepthCache(tmp_path / "file" / "cache", readers, "hha", encoder_ranges("hha"), (40, 32))
+
+
 def test_depth_cache_gives_the_same_samples_and_is_keyed(tmp_path):
     root = _toy_copy(tmp_path)
     refs, readers = index_frames(root)

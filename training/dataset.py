@@ -112,9 +112,12 @@ class DepthCache:
                    "index_sha256": _sha((reader.path / "frames.jsonl").read_bytes()), "code_sha256": code}
             digest = _sha(json.dumps(key, sort_keys=True).encode())[:24]
             d = self.root / f"{Path(rec).name}-{digest}"
-            d.mkdir(parents=True, exist_ok=True)
-            if not (d / "key.json").exists():
-                _atomic_write(d / "key.json", json.dumps(key, indent=1).encode())
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+                if not (d / "key.json").exists():
+                    _atomic_write(d / "key.json", json.dumps(key, indent=1).encode())
+            except OSError as exc:
+                raise ValueError(f"data.cache: cannot keep the cache in {self.root}: {exc.strerror} ({d})") from None
             self.dirs[rec] = d
         self.hits = self.misses = 0
 

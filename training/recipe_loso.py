@@ -130,10 +130,13 @@ def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads:
 
 
 def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> dict[str, dict]:
-    """Each run's INT8 bundle (made once) and its report on the test split (made once)."""
+    """Each run's INT8 bundle (made once) and its report on the test split (made once), the models side
+    by side (the quantizer and the graph are single-threaded for the most part)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     drop = SCALES[scale]["max_int8_drop"]
-    reports = {}
-    for m in models:
+
+    def one(m: str) -> dict:
         bundle = out / "bundles" / m
         if not (bundle / "model.json").exists():
             _run(arborseg_command("export", out / "loso-recipe" / "runs" / run_name(m), "--out", bundle,
@@ -144,8 +147,14 @@ def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> di
             report.parent.mkdir(parents=True, exist_ok=True)
             _run(arborseg_command("eval", bundle, "--data", test, "--json", "--out", report),
                  out / "logs" / f"eval-{m}.log", f"eval {m}")
-        reports[m] = json.loads(report.read_text())
-    return reports
+        return json.loads(report.read_text())
+
+    with ThreadPoolExecutor(max_workers=len(models)) as pool:
+        futures = {m: pool.submit(one, m) for m in models}
+    errors = [f.exception() for f in futures.values() if f.exception() is not None]
+    if errors:
+        raise JobError("; ".join(str(e) for e in errors), "\n".join(getattr(e, "tail", "") for e in errors))
+    return {m: f.result() for m, f in futures.items()}
 
 
 def summarise(reports: dict[str, dict], left_out: list[str]) -> dict:
