@@ -84,6 +84,7 @@ def test_job_trains_exports_scores_and_resumes_as_done(toy, tmp_path):
     assert json.loads((out / "loso.json").read_text()) == body
     # the two bundles are different networks: the left-out one never trained on species0
     bundles = out / "bundles"
+    assert sorted(p.name for p in bundles.iterdir()) == ["all", "species0"]  # each renamed whole, none partial
     assert (bundles / "all" / "model.onnx").read_bytes() != (bundles / "species0" / "model.onnx").read_bytes()
     # run again: nothing is trained, exported or scored anew
     before = {f: f.stat().st_mtime_ns for f in (out / "reports").iterdir()} | {

@@ -106,7 +106,10 @@ def markdown(rep: dict) -> str:
 
 
 def write(rep: dict, path: Path) -> None:
-    path.write_text(json.dumps(rep, indent=1))
+    """The report as JSON, whole or not at all (a job that finds it takes it as done)."""
+    from edge.atomic import atomic_write
+
+    atomic_write(path, json.dumps(rep, indent=1))
 
 
 def recordings_under(data: str | Path) -> list[Path]:

@@ -16,6 +16,7 @@ job is run again until it is done. The commands are the project's CLI, run with 
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -138,10 +139,14 @@ def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> di
 
     def one(m: str) -> dict:
         bundle = out / "bundles" / m
-        if not (bundle / "model.json").exists():
-            _run(arborseg_command("export", out / "loso-recipe" / "runs" / run_name(m), "--out", bundle,
+        if not bundle.is_dir():
+            # written beside and renamed when whole: a stopped export is never taken for a bundle
+            partial = out / "bundles" / f".{m}.partial"
+            shutil.rmtree(partial, ignore_errors=True)
+            _run(arborseg_command("export", out / "loso-recipe" / "runs" / run_name(m), "--out", partial,
                                   "--precision", "int8", *(() if drop is None else ("--max-int8-drop", drop))),
                  out / "logs" / f"export-{m}.log", f"export {m}")
+            partial.rename(bundle)
         report = out / "reports" / f"test-{m}.json"
         if not report.exists():
             report.parent.mkdir(parents=True, exist_ok=True)
