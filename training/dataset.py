@@ -117,7 +117,7 @@ class DepthCache:
                 if not (d / "key.json").exists():
                     _atomic_write(d / "key.json", json.dumps(key, indent=1).encode())
             except OSError as exc:
-                raise ValueError(f"data.cache: cannot keep the cache in {self.root}: {exc.strerror} ({d})") from None
+                raise ValueError(f"data.cache: cannot keep the cache in {self.root}: {exc.strerror or exc} ({d})") from None
             self.dirs[rec] = d
         self.hits = self.misses = 0
 

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from edge.atomic import atomic_write
 from edge.progress import Progress, track
 
 from . import config as config_mod
@@ -107,8 +108,6 @@ def markdown(rep: dict) -> str:
 
 def write(rep: dict, path: Path) -> None:
     """The report as JSON, whole or not at all (a job that finds it takes it as done)."""
-    from edge.atomic import atomic_write
-
     atomic_write(path, json.dumps(rep, indent=1))
 
 

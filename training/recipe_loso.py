@@ -156,7 +156,7 @@ def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> di
 
     with ThreadPoolExecutor(max_workers=len(models)) as pool:
         futures = {m: pool.submit(one, m) for m in models}
-    errors = [f.exception() for f in futures.values() if f.exception() is not None]
+    errors = [e for e in (f.exception() for f in futures.values()) if e is not None]
     if errors:
         raise JobError("; ".join(str(e) for e in errors), "\n".join(getattr(e, "tail", "") for e in errors))
     return {m: f.result() for m, f in futures.items()}
