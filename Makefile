@@ -51,8 +51,18 @@ apt-test:
 demo: venv
 	$(VENV)/bin/arborseg demo
 
+# Three tiers, all always run, each module on one worker so that its fixtures are built once:
+# 1. `parallel` (training, export, rendering, pure maths, links that assert no time) on two workers, each
+#    worker's torch on one thread so that the two share the cores instead of fighting over them;
+# 2. the light tests that wait on links, pace a source or assert a rate (`timed`, or in no tier's module),
+#    two at a time: beside one another they leave each other the cores that tier 1 would take;
+# 3. `alone`: the benchmarks and the graphs timed at full load, one at a time with nothing beside them.
 test: venv-test
-	$(PY) -m pytest -q
+	@rc=0; \
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m "parallel and not timed and not alone" -n 2 --dist loadgroup || rc=$$?; \
+	$(PY) -m pytest -q -m "not alone and (timed or not parallel)" -n 2 --dist loadgroup || rc=$$?; \
+	$(PY) -m pytest -q -m alone || rc=$$?; \
+	exit $$rc
 
 test-fast: venv-test
 	$(PY) -m pytest -q -m "not slow"

@@ -80,6 +80,15 @@ def interrupt(proc: subprocess.Popen, out: Lines, err: Lines, timeout: float = 6
     return out.text(), err.text()
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's loadgroup, each module is one group (its module fixtures are built once, on
+    one worker) unless it names a group of its own: modules that share a fixed port share a group, so
+    that they never run at the same time."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
 @pytest.fixture
 def small_intrinsics():
     from edge.frame import Intrinsics

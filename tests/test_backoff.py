@@ -6,6 +6,9 @@ import pytest
 
 from edge.backoff import Backoff
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def test_backoff_doubles_to_a_ceiling_and_resets():
     b = Backoff(0.5, 3.0)

@@ -9,6 +9,9 @@ import pytest
 from conftest import arborseg
 from edge.bench.host import fixed_work, summary
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 
 def test_fixed_work_is_the_same_every_call():
     # the timed call must be pure (same inputs, same bytes out) so that time differences are the host's

@@ -4,7 +4,12 @@ from __future__ import annotations
 import json
 import shutil
 
+import pytest
+
 from conftest import arborseg
+
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
 
 
 def test_times_each_bundle_on_its_probe_and_reports_ratios_to_the_first(tmp_path):

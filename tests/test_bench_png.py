@@ -8,9 +8,13 @@ import sys
 import zlib
 
 import numpy as np
+import pytest
 
 from edge.bench import png
 from edge.recording.codec import decode_png, encode_png
+
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
 
 
 def _args(**kw):

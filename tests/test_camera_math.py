@@ -9,6 +9,9 @@ from edge.cameras.gravity import GravityFilter, gravity_from_mounting
 from edge.cameras.reconnect import missed_frames
 from edge.cameras.units import depth_mm_to_m
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def test_timedelta_ns_is_exact():
     from datetime import timedelta

@@ -7,6 +7,9 @@ from edge.depth.cleanup import (CleanupConfig, clean_depth, fill_small_holes, in
 from edge.depth.reference.cleanup import clean_depth_baseline
 from edge.frame import FrameError, Intrinsics
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def flat(v=3.0, shape=(40, 50)):
     return np.full(shape, v, np.float32)

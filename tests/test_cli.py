@@ -11,6 +11,10 @@ from edge.recording import RecordingReader
 
 from conftest import PY, ROOT, arborseg
 
+# binds no fixed port, and measures no time but in its benchmark (`alone`): `make test` runs it beside another
+# module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 NO_TORCH = r"""
 import sys
 sys.modules['torch'] = None          # any 'import torch' now raises ImportError
@@ -112,6 +116,7 @@ def test_config_error_exit_status(tmp_path):
     assert p.returncode == 2 and "recorder.bogus: unknown key" in p.stderr
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_bench_pipeline_json():
     """The headline is the shipped graph (synthetic replay, recorder included), not a lighter one."""

@@ -6,6 +6,9 @@ from edge.config import ConfigError, apply_overrides, load_config, parse_value
 
 from conftest import arborseg
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 GOOD = """
 [graph]
 source = "recorded"

@@ -18,6 +18,9 @@ from edge.recording import RecordingReader
 
 from conftest import ROOT, arborseg
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 BUNDLE = ROOT / "models" / "default"
 FLOOR = 0.80
 

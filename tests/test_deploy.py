@@ -15,6 +15,9 @@ from edge.registry import KINDS, resolve
 from conftest import ROOT
 from tiny_model import make_bundle
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 INSTALL = ROOT / "deploy" / "install.sh"
 UNITS = sorted((ROOT / "systemd").glob("*.service"))
 PROFILES = sorted((ROOT / "deploy" / "profiles").glob("*.toml"))

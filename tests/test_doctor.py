@@ -13,6 +13,9 @@ from edge.doctor import FAIL, OK, WARN, check_devices, check_serial, usb_devices
 from conftest import PY, ROOT, arborseg
 from tiny_model import make_bundle
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 LINE = re.compile(r"^(OK|WARN|FAIL) +(config|library|cpu|device|bundle|zenoh|mavlink): \S")
 
 

@@ -7,6 +7,9 @@ import numpy as np
 import pytest
 from conftest import ROOT, arborseg
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 pytest.importorskip("onnxruntime")
 
 

@@ -17,6 +17,9 @@ from edge.recording import RecordingReader
 
 from conftest import PY, ROOT, arborseg
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 SMALL = ["--set", "flaky_scene.width=32", "--set", "flaky_scene.height=24"]
 
 

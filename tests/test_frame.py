@@ -3,6 +3,9 @@ import pytest
 
 from edge.frame import Frame, FrameError, Intrinsics
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def test_source_arrays_are_read_only(frame_factory):
     f = frame_factory()

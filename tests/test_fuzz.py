@@ -21,6 +21,9 @@ from edge.recording import RecordingError, RecordingWriter, open_recording
 from conftest import ROOT, arborseg, make_frame
 from tiny_model import make_bundle
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 CLI_FUZZ = settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 LIMIT_S = 20.0

@@ -16,6 +16,9 @@ from conftest import PY, ROOT, arborseg
 from edge.cli.get_cmd import format_list, format_stats
 from zenoh_util import free_port
 
+# binds no fixed port, and measures no time but in its `timed` tests: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def _edge(tmp_path, robot: str, camera: str, port: int, queryable: bool = True) -> subprocess.Popen:
     cfg = tmp_path / f"{robot}-{camera}.toml"
@@ -93,6 +96,7 @@ def test_info_reads_back_what_the_edge_publishes(front):
     assert any(x.startswith("  streams      labels ") and "arborseg/orchard1/front/labels" in x for x in lines)
 
 
+@pytest.mark.timed
 @pytest.mark.slow
 def test_stats_gives_the_edge_rate(front):
     time.sleep(1.2)  # a full stats window since the edge started
@@ -129,6 +133,7 @@ def test_list_shows_live_cameras_and_forgets_a_stopped_one(front, tmp_path):
     assert [(c["robot"], c["camera"]) for c in json.loads(p.stdout)["cameras"]] == [("orchard1", "front")]
 
 
+@pytest.mark.timed
 @pytest.mark.slow
 def test_nothing_answering_is_one_line_and_exit_1(front):
     p = arborseg("get", "--connect", front, "--robot", "nobody", "--timeout", "1", timeout=60)

@@ -15,6 +15,10 @@ from test_faults import record_scene
 
 from edge.recording import RecordingReader
 
+# measures no time but in its `timed` tests; runs the default config, whose zenoh listens on its fixed port, so it shares a
+# worker with the other modules that do (`default-config`): `make test` runs it beside another module (pytest-xdist)
+pytestmark = [pytest.mark.parallel, pytest.mark.xdist_group("default-config")]
+
 
 def _one_line_error(p, needle, rc=2):
     assert p.returncode == rc, (p.returncode, p.stdout, p.stderr)
@@ -170,6 +174,7 @@ def test_a_jump_in_replay_timestamps_is_cut_and_counted(tmp_path):
     assert s["frames"] == 6 and s["stages"]["recorded"]["counters"]["timestamp_gaps"] == 1
 
 
+@pytest.mark.timed
 @pytest.mark.parametrize("how", ["duration", "sigterm"])
 @pytest.mark.slow
 def test_duration_and_sigterm_win_within_two_seconds(tmp_path, how):

@@ -15,6 +15,9 @@ from edge.depth.hha import HhaRanges, compute_hha, estimate_gravity, hha
 from edge.frame import Frame, FrameError, Intrinsics
 from edge.synthetic import Cylinder, camera_pose, gravity_in_camera, render
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 REF = ROOT / "tests" / "data" / "hha_reference"
 
 

@@ -18,6 +18,9 @@ from edge.depth.hha_float64 import geometry, round_half_away_u8
 from edge.frame import Intrinsics
 from edge.synthetic import camera_pose, gravity_in_camera, render
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 
 def scene(pitch_deg=15, w=160, h=120):
     f = (w / 2) / math.tan(math.radians(35))

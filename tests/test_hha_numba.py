@@ -23,6 +23,9 @@ from edge.depth.normals import plane_normals
 from edge.frame import Frame, FrameError, Intrinsics
 from edge.synthetic import camera_pose, gravity_in_camera, render
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 needs_numba = pytest.mark.skipif(not hha_numba.numba_available(),
                                  reason="numba not importable or ARBORSEG_NO_NUMBA set: no compiled path to compare")
 REF = ROOT / "tests" / "data" / "hha_reference"

@@ -5,6 +5,11 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("edge", "training", "sim_sources")
 

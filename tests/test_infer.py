@@ -12,6 +12,9 @@ from edge.stages.infer import InferConfig, InferenceStage
 
 from tiny_model import make_bundle, reference_labels
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 pytest.importorskip("onnx")
 
 

@@ -14,6 +14,9 @@ import pytest
 from conftest import ROOT, arborseg
 from tiny_model import make_bundle
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 BUNDLE = ROOT / "models" / "default"
 
 

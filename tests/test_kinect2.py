@@ -24,6 +24,9 @@ from edge.stages.kinect2 import Kinect2Config, Kinect2Source
 from edge.stages.recorder import RecorderConfig, RecorderSink
 from edge.synthetic import camera_pose, render
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 IR = types.SimpleNamespace(fx=365.5, fy=365.5, cx=257.3, cy=206.9)
 
 

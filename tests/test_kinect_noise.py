@@ -8,6 +8,9 @@ from edge.depth.kinect_noise import (KinectNoiseConfig, axial_sigma_m, incidence
                                      lateral_sigma_px)
 from edge.frame import Intrinsics
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 INTR = Intrinsics(fx=182.75, fy=182.75, cx=127.5, cy=105.5, width=256, height=212)
 AXIAL_ONLY = KinectNoiseConfig(axial=True, lateral=False, edges=False, grazing=False, range_limits=False)
 

@@ -8,6 +8,9 @@ from edge.metrics import format_table
 from edge.runner import Graph, GraphError, GraphOptions, GraphRunner
 from edge.stages.null import NullSink
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 
 def test_latest_drops_the_oldest_and_counts():
     mb = Mailbox("e", capacity=2, policy="latest")

@@ -7,6 +7,9 @@ import pytest
 
 from conftest import arborseg
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 
 def _free_port(kind=socket.SOCK_STREAM):
     with socket.socket(socket.AF_INET, kind) as s:

@@ -339,6 +339,7 @@ def test_config_and_help_stay_light():
     assert "udpin:127.0.0.1:14550" in p.stdout  # the monitor's help shows its loopback default
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_bench_mavlink_json():
     from conftest import arborseg

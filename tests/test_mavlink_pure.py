@@ -11,6 +11,9 @@ from edge.mavlink import leafgrid, obstacle, rules
 from edge.mavlink.signing import KeyFileError, load_key
 from mavlink_helpers import known_arrays, known_intrinsics
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 UMAX = 65535
 # Hand computation for the known camera (fx = 100, cx = 31.5, W = 64), 8 sectors:
 # field of view from atan(-32/100) to atan(32/100) = +-17.7447 deg, increment 35.4893 / 8 = 4.43617 deg.

@@ -7,6 +7,9 @@ import pytest
 
 from tests.conftest import arborseg, make_frame
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 pytest.importorskip("foxglove", reason="needs the foxglove extra")
 mcap_reader = pytest.importorskip("mcap.reader", reason="needs the foxglove extra")
 pytest.importorskip("google.protobuf", reason="needs protobuf (foxglove extra)")

@@ -7,6 +7,10 @@ import pytest
 
 from conftest import PY, ROOT, arborseg
 
+# measures no time; runs the default config, whose zenoh listens on its fixed port, so it shares a
+# worker with the other modules that do (`default-config`): `make test` runs it beside another module (pytest-xdist)
+pytestmark = [pytest.mark.parallel, pytest.mark.xdist_group("default-config")]
+
 
 def _free(kind=socket.SOCK_STREAM):
     with socket.socket(socket.AF_INET, kind) as s:

@@ -1,10 +1,14 @@
 import cv2
 import numpy as np
+import pytest
 
 from edge.classes import SIX
 from edge.stage import StageContext
 from edge.stages.overlay import OverlayConfig, OverlaySink
 from edge.drawing import overlay
+
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
 
 
 def test_overlay_sink_writes_rate_limited_panels(tmp_path, frame_factory):

@@ -6,6 +6,10 @@ import pytest
 
 from conftest import arborseg
 
+# binds no fixed port, and measures no time but in its benchmark (`alone`): `make test` runs it beside another
+# module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 ENV = {"DEPTHAI_LEVEL": "error"}
 
 
@@ -72,6 +76,7 @@ def test_camera_configs_validate_without_devices_and_name_the_key():
     assert arborseg("validate", "--set", "graph.source=oakd", timeout=20).returncode == 0
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_bench_cameras_json():
     import importlib.util

@@ -6,6 +6,9 @@ import pytest
 from edge import progress
 from edge.progress import LiveLine, Progress, format_duration, track
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 class Terminal(io.StringIO):
     def isatty(self):

@@ -7,6 +7,9 @@ import tomllib
 
 import pytest
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 pytest.importorskip("torch")
 
 from conftest import arborseg  # noqa: E402

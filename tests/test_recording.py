@@ -14,6 +14,9 @@ from edge.recording.codec import depth_to_png16, png16_to_depth
 
 from conftest import PY, ROOT
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def write_rec(path, frames, **kw):
     with RecordingWriter(path, frames[0].intrinsics, **kw) as w:

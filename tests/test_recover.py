@@ -13,6 +13,9 @@ ort = pytest.importorskip("onnxruntime")
 from training import config as config_mod  # noqa: E402
 from training.models import ModelSpec, build  # noqa: E402
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = ROOT / "models" / "default"
 

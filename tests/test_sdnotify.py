@@ -10,6 +10,9 @@ from edge.sdnotify import SystemdNotifier
 
 from conftest import PY, ROOT
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 
 def listen(tmp_path):
     path = str(tmp_path / "notify.sock")

@@ -12,6 +12,9 @@ import pytest
 from tests.conftest import PY, ROOT, arborseg
 from tests.sim_helpers import require_egl
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 # the two presets that build fastest: these tests are about the frames and files, not the trees
 GEN = ["sim", "generate", "--species", "ca_black_oak,eastern_cottonwood", "--instances", "1", "--size", "64x53",
        "--quiet"]

@@ -6,6 +6,9 @@ from edge.frame import Intrinsics
 from sim_sources.camera import look_at_level
 from tests.sim_helpers import ray_cast, require_egl, small_species
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 @pytest.fixture(scope="module")
 def renderer():

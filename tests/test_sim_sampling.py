@@ -13,6 +13,9 @@ from sim_sources.mesh import leaf_mask
 from sim_sources.render import Sky
 from sim_sources.species import LEAF_SHAPES, PER_LEVEL, SpeciesError, species_dict, species_from_dict
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 SIX = ["black_tupelo", "ca_black_oak", "eastern_cottonwood", "quaking_aspen", "sassafras", "weeping_willow"]
 HELD_OUT = "london_plane"
 N_TREES = 40

@@ -12,6 +12,9 @@ from sim_sources.mesh import leaf_mask, tree_mesh
 from sim_sources.species import SpeciesError, load, load_file
 from sim_sources.tree import BRANCH, LEAF, TRUNK, TWIG, generate, shape_ratio
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 SIX = ["black_tupelo", "ca_black_oak", "eastern_cottonwood", "quaking_aspen", "sassafras", "weeping_willow"]
 
 

@@ -9,6 +9,9 @@ from edge.supervise import ReopeningSource, ReopenPolicy
 
 from test_mailbox_runner import Collect
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 
 class FlakyCamera:
     """Stands in for a USB camera (no hardware here): dies, stalls, then works again."""

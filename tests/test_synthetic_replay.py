@@ -9,6 +9,9 @@ from edge.recording import RecordingReader
 from edge.stage import StageContext
 from tests.conftest import ROOT, arborseg
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 DEMO = ROOT / "data" / "demo"
 
 

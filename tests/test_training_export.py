@@ -15,6 +15,9 @@ from training import config as config_mod  # noqa: E402
 from training.toydata import make_toy_dataset  # noqa: E402
 from training.train import Trainer, load_model  # noqa: E402
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 # name -> (arch, schedule, extra model keys)
 RUNS = {"edge_lite": ("edge_lite", "async", {}), "rgb": ("rgb", "sync", {}),

@@ -13,6 +13,9 @@ from training import config as config_mod  # noqa: E402
 from training import models  # noqa: E402
 from training.train import Teacher, Trainer  # noqa: E402
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 EDGE = {"arch": "edge_lite", "pretrained": False, "fine_head": True}
 RUN = {"run": {"seed": 5}, "schedule": {"epochs": 1, "max_steps_per_epoch": 2, "val_frames": 2}}
 

@@ -7,6 +7,9 @@ from training.metrics import (Evaluator, boundary_f1, confusion, half_width, iou
                               thickness_counts, total_accuracy)
 from training.weights import PixelCounter, median_frequency_weights
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 VOID = 255
 
 

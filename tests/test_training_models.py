@@ -9,6 +9,9 @@ from training.models.efficientnet_lite import Lite0Encoder, lite0_weights_availa
 from training.models.hhanet import HHANet  # noqa: E402
 from training.models.segnet import mask_pool, mask_unpool  # noqa: E402
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def spec(arch, k=6):
     return ModelSpec(arch, k, DEFAULT_DEPTH_CHANNELS[arch], width_mult=0.125, pretrained=False)

@@ -11,6 +11,9 @@ torch = pytest.importorskip("torch")
 
 from conftest import arborseg  # noqa: E402
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 STEPS = ("stride4", "fine", "fast", "head", "joint")
 
 

@@ -17,6 +17,9 @@ from training.config import to_toml  # noqa: E402
 from training.data import SplitConfig, index_frames, split  # noqa: E402
 from training.train import Trainer, param_groups  # noqa: E402
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 RUN_DEFAULTS = {"run": {"seed": 3}, "schedule": {"epochs": 1, "max_steps_per_epoch": 2, "val_frames": 2}}
 

@@ -19,6 +19,9 @@ from training.depth_encoding import depth_encoder, depth_noise, encoder_ranges  
 from training.toydata import make_toy_dataset  # noqa: E402
 from training.train import Trainer  # noqa: E402
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 # whole epochs: the toy's 6 training frames in batches of 2 are 3 batches an epoch
 RUN_DEFAULTS = {"run": {"seed": 5}, "schedule": {"epochs": 2, "val_frames": 1}}

@@ -7,6 +7,9 @@ import pytest
 
 from conftest import arborseg
 
+# its figures or timing windows hold only with nothing beside it: `make test` runs it alone
+pytestmark = pytest.mark.alone
+
 
 @pytest.mark.slow
 def test_bench_zenoh_json_reports_latency_of_received_frames():

@@ -15,6 +15,9 @@ from edge.zenoh import render, schema
 from edge.zenoh.session import SessionSettings, config_entries
 from edge.zenoh.stats import StatsWindow
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 
 def test_labels_png_round_trip_is_bit_exact_for_every_id():
     rng = np.random.default_rng(3)

@@ -16,6 +16,9 @@ import pytest
 from conftest import PY, ROOT
 from zenoh_util import free_port, read_json_line, scene_frames, start_publisher, stop
 
+# measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
+pytestmark = pytest.mark.parallel
+
 DEPLOY = ROOT / "deploy" / "zenoh"
 PLACEHOLDER = "/etc/arborseg/zenoh/"
 

@@ -29,7 +29,8 @@ STEPS = ("stride4", "fine", "fast", "head", "joint")
 SCALES = {
     "shipped": {},
     "smoke": {"data": {"width": 48, "height": 40},
-              "schedule": {"batch_size": 2, "max_steps_per_epoch": 2, "val_frames": 2}},
+              "schedule": {"batch_size": 2, "max_steps_per_epoch": 2, "val_frames": 2,
+                           "epochs": 1, "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 1}},
 }
 
 
