@@ -54,14 +54,19 @@ demo: venv
 # Three tiers, all always run, each module on one worker so that its fixtures are built once:
 # 1. `parallel` (training, export, rendering, pure maths, links that assert no time) on two workers, each
 #    worker's torch on one thread so that the two share the cores instead of fighting over them;
-# 2. the light tests that wait on links, pace a source or assert a rate (`timed`, or in no tier's module),
-#    two at a time: beside one another they leave each other the cores that tier 1 would take;
+# 2. the light tests that wait on links, pace a source or assert a rate (`timed`, or in a module marked neither
+#    `parallel` nor `alone`), two at a time: beside one another they leave each other the cores that tier 1
+#    would take;
 # 3. `alone`: the benchmarks and the graphs timed at full load, one at a time with nothing beside them.
 test: venv-test
-	@rc=0; \
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m "parallel and not timed and not alone" -n 2 --dist loadgroup || rc=$$?; \
-	$(PY) -m pytest -q -m "not alone and (timed or not parallel)" -n 2 --dist loadgroup || rc=$$?; \
-	$(PY) -m pytest -q -m alone || rc=$$?; \
+	@rc=0; failed=""; \
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m "parallel and not timed and not alone" -n 2 --dist loadgroup \
+	  || { rc=$$?; failed="$$failed, 1 (parallel)"; }; \
+	$(PY) -m pytest -q -m "not alone and (timed or not parallel)" -n 2 --dist loadgroup \
+	  || { rc=$$?; failed="$$failed, 2 (light)"; }; \
+	$(PY) -m pytest -q -m alone || { rc=$$?; failed="$$failed, 3 (alone)"; }; \
+	if [ -n "$$failed" ]; then echo "make test: FAILED in tier(s) $${failed#, }; each summary is above"; \
+	else echo "make test: all three tiers passed"; fi; \
 	exit $$rc
 
 test-fast: venv-test
