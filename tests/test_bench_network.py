@@ -25,6 +25,14 @@ def test_times_each_bundle_on_its_probe_and_reports_ratios_to_the_first(tmp_path
     assert second["cpu_ratio"] == second["cpu_median_ms"] / first["cpu_median_ms"]
     # one thread: the process's CPU over a call is about its wall time, never twice it
     assert first["cpu_median_ms"] < 1.5 * first["wall_median_ms"]
+    # the host's fixed work timed in the same rounds: each bundle's time in units of it
+    ref = r["host_reference"]["cpu_median_ms"]
+    assert ref > 0 and "20 passes" in r["host_reference"]["work"]
+    for b in (first, second):
+        assert b["per_host_reference"] == b["cpu_median_ms"] / ref
+    # the network (a few ms or more) and 20 element-wise passes over 217k floats are of the
+    # same order on any CPU: a reference that was not run, or ran nothing, would be far off
+    assert 0.3 < first["per_host_reference"] < 100
 
 
 def test_a_bundle_without_probe_is_one_line_and_exit_2(tmp_path):

@@ -58,9 +58,15 @@ class CpuHog:
                 self.proc.kill()
 
 
+# the fixed work's size wherever it serves as the host's speed reference (here and in
+# `arborseg bench network`), so that the figures of both benches are of the same work
+REFERENCE_PASSES = 20
+
+
 def add_arguments(p) -> None:
     p.add_argument("--seconds", type=float, default=8.0, help="length of each of the two phases (default 8)")
-    p.add_argument("--passes", type=int, default=20, help="element-wise passes per call (default 20, ~2 ms)")
+    p.add_argument("--passes", type=int, default=REFERENCE_PASSES,
+                   help=f"element-wise passes per call (default {REFERENCE_PASSES}, 2-4 ms)")
 
 
 def fixed_work(passes: int):
@@ -98,7 +104,7 @@ def summary(wall: np.ndarray, cpu: np.ndarray) -> dict:
             "cpu_p99_ms": float(np.percentile(cpu, 99)), "tail_ratio": float(np.percentile(wall, 99)) / med}
 
 
-def measure(seconds: float, passes: int = 20) -> dict:
+def measure(seconds: float, passes: int = REFERENCE_PASSES) -> dict:
     """The two phases: {"alone": summary, "others_busy": summary + spinners_running, "spinners": N}."""
     if seconds <= 0 or passes < 1:
         raise ValueError(f"--seconds must be > 0 and --passes >= 1, got {seconds} and {passes}")
