@@ -195,6 +195,41 @@ def test_resume_reproduces_the_same_weights(toy, tmp_path, how):
     assert [e["epoch"] for e in m["epochs"]] == [0, 1]
 
 
+def test_train_cli_stopped_by_sigterm_says_where_and_resumes(toy, tmp_path):
+    import re
+    import signal
+
+    from conftest import PY, Lines
+
+    cfg_path = tmp_path / "long.toml"
+    cfg_path.write_text(to_toml(cfg_dict(toy, tmp_path, "long", run={"checkpoint_batches": 1},
+                                         schedule={"epochs": 100, "max_steps_per_epoch": 0})))
+    p = subprocess.Popen([PY, "-m", "edge.cli.main", "train", str(cfg_path), "--no-progress"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = Lines(p.stderr)
+    try:
+        err.wait_for(lambda line: "checkpoint: full epoch" in line, timeout=240)
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait(timeout=120)
+    finally:
+        p.kill()
+    lines = err.text().strip().splitlines()
+    assert rc == 128 + signal.SIGTERM, lines[-5:]
+    m = re.fullmatch(r"arborseg: error: train: stopped by SIGTERM in phase full, epoch (\d+) of 100, after batch "
+                     r"(\d) of 3; its position is in (.+); the same command with --resume continues it", lines[-1])
+    assert m, lines[-1]
+    epoch, batches = int(m[1]), int(m[2])
+    state = torch.load(m[3], weights_only=True)
+    assert state["position"]["epoch"] == epoch - 1 and state["position"]["batches"] == batches < 3
+    assert not (tmp_path / "long" / "model.pt").exists()
+    # the advice works: resumed, and asked for the epochs reached, the run ends there
+    p = arborseg("train", cfg_path, "--resume", "--no-progress", "--set", f"schedule.epochs={epoch}", timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert f"resuming phase full in epoch {epoch} after batch {batches}" in p.stderr
+    m = json.loads((tmp_path / "long" / "metrics.json").read_text())
+    assert [e["epoch"] for e in m["epochs"]] == list(range(epoch))
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

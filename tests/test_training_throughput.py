@@ -2,6 +2,7 @@
 metrics.json, the depth-encoding cache, random crops, the memory format."""
 import json
 import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,52 @@ def test_a_run_stopped_inside_an_epoch_resumes_to_the_same_weights(toy, tmp_path
            [(e["epoch"], e["steps"], e["samples"], e["train_loss"]) for e in mb]
     assert [e["throughput"]["sessions"] for e in mb] == [2 if e["epoch"] == epoch else 1 for e in mb]
     assert mb[-1]["val"]["confusion"] == ma[-1]["val"]["confusion"]
+
+
+class SignalAt(Trainer):
+    """A run that gets a real SIGTERM from the outside once the batch at (epoch, batches) is done."""
+
+    def __init__(self, *a, signal_at, **kw):
+        super().__init__(*a, **kw)
+        self.signal_at = signal_at
+
+    def checkpoint_if_due(self, model, opt, phase, pos, clock, full, limit):
+        written = super().checkpoint_if_due(model, opt, phase, pos, clock, full, limit)
+        if (pos["epoch"], pos["batches"]) == self.signal_at:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return written
+
+
+def test_a_stop_signal_checkpoints_the_batch_just_done_and_resumes_to_the_same_weights(toy, tmp_path):
+    straight = Path(Trainer(cfg_dict(toy, tmp_path, "straight"), progress=False).run()["run_dir"])
+    # no checkpoint is due inside an epoch: the one at batch 2 of epoch 2 is the stop's own
+    cfg = cfg_dict(toy, tmp_path, "signalled", run={"checkpoint_minutes": 60.0})
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(train_mod.TrainingStopped) as stopped:
+        SignalAt(cfg, progress=False, signal_at=(1, 2)).run()
+    assert signal.getsignal(signal.SIGTERM) is before  # the handlers before the run are back
+    rd = tmp_path / "signalled"
+    assert stopped.value.signum == signal.SIGTERM and stopped.value.checkpoint == rd / "checkpoints" / "full-last.pt"
+    assert str(stopped.value) == (f"stopped by SIGTERM in phase full, epoch 2 of 2, after batch 2 of 3; "
+                                  f"its position is in {rd / 'checkpoints' / 'full-last.pt'}")
+    state = torch.load(rd / "checkpoints" / "full-last.pt", weights_only=True)
+    assert state["epoch"] == 0 and state["position"]["epoch"] == 1 and state["position"]["batches"] == 2
+    assert not (rd / "model.pt").exists()
+    Trainer(cfg, progress=False).run()
+    a, b = _weights(straight / "model.pt"), _weights(rd / "model.pt")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_stop_signal_in_the_last_batch_lets_the_run_finish_and_passes_the_signal_on(toy, tmp_path):
+    got = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: got.append(signum))
+    try:
+        rd = Path(SignalAt(cfg_dict(toy, tmp_path, "last"), progress=False, signal_at=(1, 3)).run()["run_dir"])
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert got == [signal.SIGTERM]  # once, after model.pt was written, to the handler that was there before
+    assert (rd / "model.pt").exists()
+    assert [e["epoch"] for e in json.loads((rd / "metrics.json").read_text())["epochs"]] == [0, 1]
 
 
 def test_resume_inside_an_epoch_refuses_another_batch_size(toy, tmp_path):

@@ -88,6 +88,20 @@ def _train(args) -> int:
         log.addHandler(handler)
         log.setLevel(logging.INFO)
         log.propagate = False  # a library that configures the root logger would print it twice
+    from .stopping import TrainingStopped
+
+    try:
+        return _train_verb(args)
+    except TrainingStopped as exc:
+        from edge.cli.common import error
+
+        again = "the same command continues it" if args.config in ("experiment", "recipe") else \
+            "the same command with --resume continues it"
+        error(f"train: {exc}; {again}")
+        return 128 + exc.signum
+
+
+def _train_verb(args) -> int:
     if args.config == "experiment":
         return _experiment(args)
     if args.config == "recipe":

@@ -10,6 +10,11 @@ Run directory (OUT/NAME):
                         the phase is done
   model.pt              the final model with everything export needs
 
+A stop signal (SIGTERM as a service manager or a machine's shutdown sends it, SIGINT as Ctrl-C) is
+honoured at the next batch boundary: the position is checkpointed and the run raises TrainingStopped, so
+a stopped session loses the batch in flight, not the minutes since the last checkpoint. A second signal
+acts as it would have without the run (the default: the process ends at once).
+
 Phases: sync = ["full"]; async = ["rgb", "depth", "fused"]. Resume skips finished phases
 and continues a phase where its last checkpoint stopped: after its last completed epoch,
 or at the next batch of the epoch it stopped in. Every random draw is seeded from
@@ -27,6 +32,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import subprocess
 import time
 from dataclasses import dataclass
@@ -44,6 +50,7 @@ from .data import SampleConfig, class_table, index_frames, split, summarize_refs
 from .dataset import DepthCache, SegDataset
 from .depth_encoding import depth_encoder, depth_noise, encoder_ranges
 from .metrics import Evaluator
+from .stopping import StopSignals, TrainingStopped
 from .weights import PixelCounter, median_frequency_weights
 
 log = logging.getLogger("arborseg.train")
@@ -185,6 +192,7 @@ class Trainer:
                                self.memory_format) if s.distill_from else None
         self.history: list[dict] = []
         self.ddp_checksums: dict[str, list[float]] = {}
+        self.stop = StopSignals()
 
     # -- files -------------------------------------------------------------------------
     def prepare_run_dir(self) -> None:
@@ -262,20 +270,27 @@ class Trainer:
         weights = self.class_weights()
         done: dict = {}
         model = None
-        for phase, epochs in phases_of(self.cfg):
-            model = self.start_model(phase, done)
-            final = self.ckpt(phase, "final")
-            if final.exists() and phase_complete(phase, self.ckpt(phase, "last"), final, epochs):
-                model.load_state_dict(torch.load(final, map_location="cpu", weights_only=True)["model"])
+        self.stop.install(enabled=self.dist.world == 1)
+        try:
+            for phase, epochs in phases_of(self.cfg):
+                model = self.start_model(phase, done)
+                final = self.ckpt(phase, "final")
+                if final.exists() and phase_complete(phase, self.ckpt(phase, "last"), final, epochs):
+                    model.load_state_dict(torch.load(final, map_location="cpu", weights_only=True)["model"])
+                    done[phase] = model
+                    continue
+                model = self.train_phase(phase, model, epochs, weights)
                 done[phase] = model
-                continue
-            model = self.train_phase(phase, model, epochs, weights)
-            done[phase] = model
-        final_report = self.validate(model, "final", -1, save=False) if self.dist.main else None
-        if self.dist.main:
-            self.save_model(model, final_report)
-            self.write_metrics({"final": final_report, **({"ddp_param_checksums": self.ddp_checksums}
-                                                          if self.ddp_checksums else {})})
+            final_report = self.validate(model, "final", -1, save=False) if self.dist.main else None
+            if self.dist.main:
+                self.save_model(model, final_report)
+                self.write_metrics({"final": final_report, **({"ddp_param_checksums": self.ddp_checksums}
+                                                              if self.ddp_checksums else {})})
+        finally:
+            self.stop.restore()
+        if self.stop.signum is not None:
+            # asked to stop during the last batch: the run is whole now, and the stop goes on to the caller
+            signal.raise_signal(self.stop.signum)
         self.barrier()
         return {"run_dir": str(self.run_dir), "final": final_report}
 
@@ -351,22 +366,33 @@ class Trainer:
                 bar.set_postfix(loss=f"{pos['loss_sum'] / pos['steps']:.3f}")
                 bar.update(1)
             clock.step_done()
-            self.checkpoint_if_due(net if model is None else model, opt, phase, pos, clock, full, limit)
+            written = self.checkpoint_if_due(net if model is None else model, opt, phase, pos, clock, full, limit)
+            if self.stop.signum is not None and not epoch_done(pos, full, limit):
+                if not written:
+                    self.checkpoint_position(net if model is None else model, opt, phase, pos, clock, full)
+                bar.close()
+                raise TrainingStopped(self.stop.signum, phase, pos["epoch"], epochs, pos["batches"], full,
+                                      self.ckpt(phase, "last"))
         bar.close()
         clock.store(pos)
         return pos
 
-    def checkpoint_if_due(self, model, opt, phase: str, pos: dict, clock: EpochClock, full: int, limit: int) -> None:
+    def checkpoint_if_due(self, model, opt, phase: str, pos: dict, clock: EpochClock, full: int, limit: int) -> bool:
         """A checkpoint inside the epoch, holding the position after the batch just done, when
         run.checkpoint_batches or run.checkpoint_minutes says so (not at the epoch's end, which
-        writes its own)."""
+        writes its own); whether it wrote one."""
         r = self.cfg.run
-        if not self.dist.main or pos["batches"] >= full or (limit and pos["steps"] >= limit):
-            return
+        if not self.dist.main or epoch_done(pos, full, limit):
+            return False
         by_batches = r.checkpoint_batches and pos["batches"] % r.checkpoint_batches == 0
         by_time = r.checkpoint_minutes and clock.since_checkpoint() >= 60 * r.checkpoint_minutes
         if not (by_batches or by_time):
-            return
+            return False
+        self.checkpoint_position(model, opt, phase, pos, clock, full)
+        return True
+
+    def checkpoint_position(self, model, opt, phase: str, pos: dict, clock: EpochClock, full: int) -> None:
+        """PHASE-last.pt with the position after the batch just done."""
         clock.store(pos)
         _atomic_torch(self.ckpt(phase, "last"), {"phase": phase, "epoch": pos["epoch"] - 1,
                                                  "model": unwrapped(model).state_dict(),
@@ -395,6 +421,11 @@ class Trainer:
 
 
 # -- the parts of a phase --------------------------------------------------------------------
+def epoch_done(pos: dict, full: int, limit: int) -> bool:
+    """Whether the batch just done was the epoch's last (its end writes its own checkpoint)."""
+    return pos["batches"] >= full or bool(limit and pos["steps"] >= limit)
+
+
 def phase_complete(phase: str, last: Path, final: Path, epochs: int) -> bool:
     """Whether a phase with a final checkpoint is done: a finished phase is trained further when
     the config now asks for more epochs than it has."""
@@ -431,9 +462,9 @@ def resume_phase(phase: str, last: Path, model, opt) -> tuple[int, dict | None]:
     position = state.get("position")
     set_rng_state(state.get("rng"))
     if position:
-        log.info("resuming phase %s in epoch %d after batch %d", phase, start, position["batches"])
+        log.info("resuming phase %s in epoch %d after batch %d", phase, start + 1, position["batches"])
     else:
-        log.info("resuming phase %s after epoch %d", phase, start - 1)
+        log.info("resuming phase %s after epoch %d", phase, start)
     return start, position
 
 

@@ -1,0 +1,46 @@
+"""Stopping a training run between batches: a stop signal becomes a checkpoint and an exception.
+
+Torch-free, so that the CLI can name the exception without importing the trainer.
+"""
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+
+
+class TrainingStopped(Exception):
+    """A stop signal ended the run at a batch boundary, after the checkpoint of its position."""
+
+    def __init__(self, signum: int, phase: str, epoch: int, epochs: int, batches: int, full: int,
+                 checkpoint: Path) -> None:
+        self.signum, self.checkpoint = signum, checkpoint
+        super().__init__(f"stopped by {signal.Signals(signum).name} in phase {phase}, epoch {epoch + 1} of {epochs}, "
+                         f"after batch {batches} of {full}; its position is in {checkpoint}")
+
+
+class StopSignals:
+    """SIGTERM and SIGINT, while installed, only ask the run to stop (``signum``); the first one puts
+    the handlers that were there before back, so a second signal acts as it would have. Installed
+    from the main thread of a single process only: signal handlers exist in the main thread, and
+    under DDP the ranks would stop at different batches."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def install(self, enabled: bool = True) -> "StopSignals":
+        if enabled and threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._request) for s in self.SIGNALS}
+        return self
+
+    def _request(self, signum, frame) -> None:
+        self.signum = signum
+        self.restore()
+
+    def restore(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
