@@ -11,8 +11,9 @@ is the cost on one core.
 
 A shared host's speed drifts by up to 2x between days, so each round also times `arborseg bench
 host`'s fixed work (``host_reference``); a bundle's ``per_host_reference`` (its CPU time over the
-reference's) compares runs taken on different days, where milliseconds alone would compare the
-host's moods.
+reference's) compares runs taken on different days on one kind of CPU, where milliseconds alone
+would compare the host's moods. Across instruction sets it does not carry over: the INT8 kernels and
+the float reference gain differently from, say, VNNI.
 """
 from __future__ import annotations
 
