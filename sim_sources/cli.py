@@ -35,6 +35,10 @@ def register(sub) -> None:
     g.add_argument("--vary", type=float, default=None, metavar="AMOUNT",
                    help="with --species sampled: scale of every spread, 0..2 (0 = blends of the presets only, under "
                         "a fixed look but for the sun azimuth; default 1)")
+    g.add_argument("--weeping", type=float, default=None, metavar="SHARE",
+                   help="with --species sampled: the share of trees (0..1, times min(vary, 1)) that hang their "
+                        "twigs whatever their presets, so a pool without a weeping preset holds weeping crowns "
+                        "(default 0)")
     g.add_argument("--instances", default=None, metavar="N|A-B|LIST",
                    help="instances per species: N (ids 0..N-1), a range A-B or a list 0,3,4. "
                         f"Default: the paper's {PAPER_TREES} trees spread over the species")
@@ -120,10 +124,11 @@ def cmd_generate(args) -> int:
             resolve_list(",".join(presets))
         if SAMPLED in specs:
             sampling = Sampling(pool=tuple(names_of(args.pool)) if args.pool else (),
-                                vary=1.0 if args.vary is None else args.vary)
+                                vary=1.0 if args.vary is None else args.vary,
+                                weeping=0.0 if args.weeping is None else args.weeping)
             sampling.presets()  # a held-out, unknown or bad pool preset fails here, before any render
-        elif args.pool is not None or args.vary is not None:
-            raise ValueError("--pool and --vary apply to --species sampled")
+        elif args.pool is not None or args.vary is not None or args.weeping is not None:
+            raise ValueError("--pool, --vary and --weeping apply to --species sampled")
         instances = parse_instances(args.instances, len(specs))
         intr = camera_intrinsics(args.camera, args.size)
     except (SpeciesError, ValueError) as exc:

@@ -14,7 +14,10 @@
   orientation; a 3-level and a 4-level preset blend twig level with twig level, and a middle
   branch level only one of them has comes from that one alone;
 - bark, leaf and ground colours: the presets' colour mixed towards one from a plausible palette;
-- the look: sun elevation, azimuth, intensity, colour and ambient, sky gradient, haze and clouds.
+- the look: sun elevation, azimuth, intensity, colour and ambient, sky gradient, haze and clouds;
+- a growth habit no preset of the pool need have: with ``weeping`` > 0, that share of the trees
+  (times min(vary, 1)) hang their twigs (``attraction_up`` drawn in ``WEEPING_ATTRACTION``), so a
+  pool without a weeping preset still holds weeping crowns.
 
 Every key draws from its own random stream (seeded by the tree and the key's name), so changing
 one key's spread, or adding a key, leaves every other draw as it was; ``vary`` scales the
@@ -51,6 +54,8 @@ BUDGET_SLACK = 1.25
 CROWN_SHAPES = 8
 #: random numbers drawn per per-level key (more than any tree's levels + 1, so L does not shift them)
 MAX_ENTRIES = 6
+#: the weeping habit's ``attraction_up`` (twigs bent towards the ground; the willow preset has -2)
+WEEPING_ATTRACTION = (-2.5, -1.0)
 
 
 @dataclass(frozen=True)
@@ -152,10 +157,12 @@ HAZY_SKY = ((0.62, 0.66, 0.72), (0.86, 0.87, 0.88))
 
 @dataclass(frozen=True)
 class Sampling:
-    """The sampling mode's settings: the preset pool (names or species files) and the spread scale."""
+    """The sampling mode's settings: the preset pool (names or species files), the spread scale and
+    the share of trees given the weeping habit."""
 
     pool: tuple[str, ...] = ()  # empty: the training presets
     vary: float = 1.0
+    weeping: float = 0.0
 
     def presets(self) -> list[Species]:
         """The pool's species, sorted by name (the draws do not depend on the order given)."""
@@ -164,6 +171,8 @@ class Sampling:
             raise SpeciesError("sampling pool: no presets")
         if not 0.0 <= self.vary <= 2.0:
             raise SpeciesError(f"--vary: expected 0..2, got {self.vary}")
+        if not 0.0 <= self.weeping <= 1.0:
+            raise SpeciesError(f"--weeping: expected a share 0..1, got {self.weeping}")
         out = {}
         for n in names:
             sp = _load(n)
@@ -174,7 +183,8 @@ class Sampling:
         return [out[k] for k in sorted(out)]
 
     def describe(self) -> dict:
-        return {"pool": [sp.name for sp in self.presets()], "vary": self.vary}
+        return {"pool": [sp.name for sp in self.presets()], "vary": self.vary,
+                **({"weeping": self.weeping} if self.weeping else {})}
 
 
 @functools.lru_cache(maxsize=64)
@@ -310,6 +320,19 @@ def _blend_tree_params(dr: _Draw, d: dict, params: dict) -> None:
         x = dr.blend(a, b)
         d[key] = _move(x, spread, dr.st.uniform(key), dr.vary)
         params[key] = {"a": a, "b": b, "blend": _r(x), "value": d[key]}
+
+
+def _weeping_habit(dr: _Draw, share: float, d: dict, params: dict) -> bool:
+    """Whether this tree weeps (a draw of its own, so every other draw stays as it was); if so, its
+    ``attraction_up`` is drawn in ``WEEPING_ATTRACTION`` instead of around its presets'."""
+    r = dr.st.rng("habit/weeping")
+    u_on, u_value = r.random(), r.random()
+    weeps = bool(u_on < share * min(dr.vary, 1.0))
+    if weeps:
+        lo, hi = WEEPING_ATTRACTION
+        d["attraction_up"] = params["attraction_up"]["value"] = _r(lo + (hi - lo) * u_value)
+    dr.rec["habit"] = {"weeping": weeps, "share": share}
+    return weeps
 
 
 def _aligned(sp: Species, key: str, i: int, n_levels: int):
@@ -460,6 +483,8 @@ def sample_tree(cfg: Sampling, seed: int, instance: int) -> SampledTree:
     params: dict[str, Any] = {}
     rec["params"] = params
     _blend_tree_params(dr, d, params)
+    if cfg.weeping:
+        _weeping_habit(dr, cfg.weeping, d, params)
     _match_levels(dr, d["levels"], d, params)
     sim = _sim_settings(dr, d["levels"], params)
     colors = _sample_colors(dr)
@@ -507,4 +532,7 @@ def support(cfg: Sampling) -> dict[str, tuple[float, float]]:
         else:
             lo, hi = lo * math.exp(-s.amount * cfg.vary), hi * math.exp(s.amount * cfg.vary)
         out[key] = (max(lo, s.lo), min(hi, s.hi))
+    if cfg.weeping and cfg.vary:
+        lo, hi = out["attraction_up"]
+        out["attraction_up"] = (min(lo, WEEPING_ATTRACTION[0]), max(hi, WEEPING_ATTRACTION[1]))
     return out

@@ -240,7 +240,50 @@ def test_cli_refuses_a_held_out_pool_and_stray_options(tmp_path, capsys):
     assert main(["sim", "generate", "--species", "sampled", "--pool", f"sassafras,{HELD_OUT}", "--out", str(tmp_path)]) == 2
     assert "london_plane is a held-out species" in capsys.readouterr().err
     assert main(["sim", "generate", "--species", "sassafras", "--vary", "0.5", "--out", str(tmp_path)]) == 2
-    assert "--pool and --vary apply to --species sampled" in capsys.readouterr().err
+    assert "--pool, --vary and --weeping apply to --species sampled" in capsys.readouterr().err
+    assert main(["sim", "generate", "--species", "sampled", "--weeping", "1.5", "--out", str(tmp_path)]) == 2
+    assert "--weeping: expected a share 0..1, got 1.5" in capsys.readouterr().err
     assert main(["sim", "generate", "--species", "sampled", "--vary", "3", "--out", str(tmp_path)]) == 2
     assert "--vary: expected 0..2" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+WITHOUT_WILLOW = ("black_tupelo", "ca_black_oak", "eastern_cottonwood", "quaking_aspen", "sassafras")
+
+
+def _twig_droop(tree) -> float:
+    """The share of the twig level's segments that point below the horizon."""
+    L = max(st.level for st in tree.stems)
+    dz = np.concatenate([np.diff(st.points[:, 2]) for st in tree.stems if st.level == L])
+    return float(np.mean(dz < 0))
+
+
+def test_the_weeping_habit_hangs_twigs_in_a_pool_without_a_weeping_preset():
+    from sim_sources.tree import generate
+
+    plain = [smp.sample_tree(smp.Sampling(pool=WITHOUT_WILLOW), 0, i) for i in range(N_TREES)]
+    weep = [smp.sample_tree(smp.Sampling(pool=WITHOUT_WILLOW, weeping=0.5), 0, i) for i in range(N_TREES)]
+    on = [t.record["habit"]["weeping"] for t in weep]
+    assert 10 <= sum(on) <= 30  # 40 draws at 0.5: outside this, 1 in 400
+    assert all("habit" not in t.record for t in plain)  # share 0: the trees, and their records, as before
+    lo, hi = smp.WEEPING_ATTRACTION
+    for p, w, weeps in zip(plain, weep, on):
+        a, b = smp.species_dict(p.species), smp.species_dict(w.species)
+        assert lo <= b["attraction_up"] <= hi if weeps else b == a
+        # the habit is a draw of its own: every other parameter and the look stay as they were
+        assert {k: v for k, v in a.items() if k != "attraction_up"} == {k: v for k, v in b.items() if k != "attraction_up"}
+        assert p.look == w.look
+    assert max(smp.species_dict(t.species)["attraction_up"] for t in plain) > 0  # none of the five weeps
+    assert min(smp.species_dict(t.species)["attraction_up"] for t in plain) > lo
+    # grown: the weeping trees' twigs point down more often than the same trees' without the habit
+    pairs = [(p, w) for p, w, weeps in zip(plain, weep, on) if weeps][:3]
+    for p, w in pairs:
+        assert _twig_droop(generate(w.species, 7)) > _twig_droop(generate(p.species, 7)) + 0.2
+    # the support holds the willow's value with the habit, not without it
+    willow = smp._load("weeping_willow").attraction_up
+    assert smp.support(smp.Sampling(pool=WITHOUT_WILLOW))["attraction_up"][0] > willow
+    assert smp.support(smp.Sampling(pool=WITHOUT_WILLOW, weeping=0.2))["attraction_up"][0] <= willow
+    # no spread, no habit; and the share is recorded where the dataset describes its sampling
+    assert not any(smp.sample_tree(smp.Sampling(pool=WITHOUT_WILLOW, vary=0.0, weeping=1.0), 0, i)
+                   .record["habit"]["weeping"] for i in range(10))
+    assert smp.Sampling(pool=WITHOUT_WILLOW, weeping=0.2).describe()["weeping"] == 0.2
