@@ -14,7 +14,7 @@ pytest.importorskip("torch")
 
 from conftest import arborseg  # noqa: E402
 
-from training.recipe_loso import JobError, summarise  # noqa: E402
+from training.recipe_loso import JobError, summarise, summarise_noises  # noqa: E402
 
 
 def _report(groups: dict[str, tuple[float, float]]) -> dict:
@@ -33,6 +33,17 @@ def test_summary_compares_each_left_out_species_with_the_model_trained_on_all():
     assert body["mean_points"] == pytest.approx({"points": -2.5, "points_4class": -3.5})
     with pytest.raises(JobError, match="no test group 'ash'.*elm, oak"):
         summarise(reports, ["ash"])
+
+
+def test_noisy_reports_get_rows_of_their_own_beside_the_clean_ones():
+    clean = {"all": _report({"oak": (0.80, 0.90)}), "oak": _report({"oak": (0.74, 0.88)})}
+    kinect = {"all": _report({"oak": (0.70, 0.85)}), "oak": _report({"oak": (0.72, 0.80)})}
+    body = summarise_noises({"": clean, "-kinect": kinect}, ["oak"])
+    assert body["species"] == summarise(clean, ["oak"])["species"]
+    assert body["kinect"]["species"]["oak"] == {"trained_on_all": 0.70, "left_out": 0.72,
+                                                "trained_on_all_4class": 0.85, "left_out_4class": 0.80,
+                                                "points": 2.0, "points_4class": -5.0}
+    assert body["kinect"]["mean_points"] == pytest.approx({"points": 2.0, "points_4class": -5.0})
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path):
@@ -84,6 +95,13 @@ def test_job_trains_exports_scores_and_resumes_as_done(toy, tmp_path):
     assert row["left_out"] == reports["species0"]["groups"]["species0"]["total_accuracy_tree"]
     assert row["trained_on_all"] == reports["all"]["groups"]["species0"]["total_accuracy_tree"]
     assert row["left_out_4class"] == reports["species0"]["groups"]["species0"]["merged_4class_total"]
+    # the same bundles scored again with Kinect v2 noise on the depth: reports and rows of their own
+    noisy = {w: json.loads((out / "reports" / f"test-{w}-kinect.json").read_text()) for w in ("all", "species0")}
+    assert {r["noise"] for r in reports.values()} == {"none"} and {r["noise"] for r in noisy.values()} == {"kinect"}
+    assert noisy["all"]["images"] == 9
+    krow = body["kinect"]["species"]["species0"]
+    assert krow["left_out"] == noisy["species0"]["groups"]["species0"]["total_accuracy_tree"]
+    assert krow["trained_on_all"] == noisy["all"]["groups"]["species0"]["total_accuracy_tree"]
     assert json.loads((out / "loso.json").read_text()) == body
     # the two bundles are different networks: the left-out one never trained on species0
     bundles = out / "bundles"

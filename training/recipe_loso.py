@@ -6,9 +6,10 @@
 2. `arborseg train recipe` on all species and without each named species, the runs side by side
    (one process each; on a GPU they share it);
 3. each run's final model exported as the shipped bundle is (static INT8);
-4. each bundle scored on the test split through the default graph (`arborseg eval BUNDLE --json`);
+4. each bundle scored on the test split through the default graph (`arborseg eval BUNDLE --json`), with
+   clean depth and with Kinect v2 noise (`--noise kinect`);
 5. ``loso.json``: for each left-out species, its test accuracy from the model that never saw it
-   against the one trained on all species (the in-species figure of the same recipe).
+   against the one trained on all species (the in-species figure of the same recipe), clean and noisy.
 
 Every part that exists is kept (finished data, finished recipe steps, bundles, reports), so the
 job is run again until it is done. The commands are the project's CLI, run with this Python.
@@ -21,6 +22,9 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+#: the depth each bundle is scored with: the report's file suffix -> `arborseg eval` arguments
+NOISES = {"": (), "-kinect": ("--noise", "kinect")}
 
 #: what each scale generates, trains and accepts: "smoke" checks the plumbing in seconds
 SCALES = {
@@ -130,14 +134,15 @@ def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads:
     return seconds
 
 
-def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> dict[str, dict]:
-    """Each run's INT8 bundle (made once) and its report on the test split (made once), the models side
-    by side (the quantizer and the graph are single-threaded for the most part)."""
+def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> dict[str, dict[str, dict]]:
+    """Each run's INT8 bundle (made once) and its reports on the test split (each made once), clean and
+    with each of NOISES, keyed by noise suffix then model; the models side by side (the quantizer and the
+    graph are single-threaded for the most part)."""
     from concurrent.futures import ThreadPoolExecutor
 
     drop = SCALES[scale]["max_int8_drop"]
 
-    def one(m: str) -> dict:
+    def one(m: str) -> dict[str, dict]:
         bundle = out / "bundles" / m
         if not bundle.is_dir():
             # written beside and renamed when whole: a stopped export is never taken for a bundle
@@ -147,19 +152,22 @@ def export_and_score(test: Path, out: Path, models: list[str], scale: str) -> di
                                   "--precision", "int8", *(() if drop is None else ("--max-int8-drop", drop))),
                  out / "logs" / f"export-{m}.log", f"export {m}")
             partial.rename(bundle)
-        report = out / "reports" / f"test-{m}.json"
-        if not report.exists():
-            report.parent.mkdir(parents=True, exist_ok=True)
-            _run(arborseg_command("eval", bundle, "--data", test, "--json", "--out", report),
-                 out / "logs" / f"eval-{m}.log", f"eval {m}")
-        return json.loads(report.read_text())
+        reports = {}
+        for suffix, noise in NOISES.items():
+            report = out / "reports" / f"test-{m}{suffix}.json"
+            if not report.exists():
+                report.parent.mkdir(parents=True, exist_ok=True)
+                _run(arborseg_command("eval", bundle, "--data", test, *noise, "--json", "--out", report),
+                     out / "logs" / f"eval-{m}{suffix}.log", f"eval {m}{suffix}")
+            reports[suffix] = json.loads(report.read_text())
+        return reports
 
     with ThreadPoolExecutor(max_workers=len(models)) as pool:
         futures = {m: pool.submit(one, m) for m in models}
     errors = [e for e in (f.exception() for f in futures.values()) if e is not None]
     if errors:
         raise JobError("; ".join(str(e) for e in errors), "\n".join(getattr(e, "tail", "") for e in errors))
-    return {m: f.result() for m, f in futures.items()}
+    return {suffix: {m: f.result()[suffix] for m, f in futures.items()} for suffix in NOISES}
 
 
 def summarise(reports: dict[str, dict], left_out: list[str]) -> dict:
@@ -180,6 +188,16 @@ def summarise(reports: dict[str, dict], left_out: list[str]) -> dict:
     mean = {k: sum(r[k] for r in rows.values()) / len(rows) for k in ("points", "points_4class")} if rows else {}
     return {"species": rows, "mean_points": mean,
             "test_total": {m: r["total_accuracy_tree"] for m, r in reports.items()}}
+
+
+def summarise_noises(reports: dict[str, dict[str, dict]], left_out: list[str]) -> dict:
+    """`summarise` of the clean reports at the top level, and of each noisy set under its name
+    (``kinect``: the same rows with Kinect v2 noise on the depth)."""
+    body = summarise(reports[""], left_out)
+    for suffix, by_model in reports.items():
+        if suffix:
+            body[suffix.lstrip("-")] = summarise(by_model, left_out)
+    return body
 
 
 def run_job(out: str | Path, left_out: list[str], data: str | None = None, test: str | None = None,
@@ -216,7 +234,7 @@ def run_job(out: str | Path, left_out: list[str], data: str | None = None, test:
     seconds = train_all(trainval, out, models, scale, threads, workers, Path(cache) if cache else out / "hha-cache",
                         progress)
     reports = export_and_score(test_dir, out, models, scale)
-    body = summarise(reports, left_out) | {"scale": scale, "training_seconds": seconds,
+    body = summarise_noises(reports, left_out) | {"scale": scale, "training_seconds": seconds,
                                            "seconds": round(time.monotonic() - t0, 1),
                                            "data": str(trainval), "test": str(test_dir)}
     atomic_write(out / "loso.json", json.dumps(body, indent=1))
