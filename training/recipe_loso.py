@@ -235,7 +235,7 @@ def run_job(out: str | Path, left_out: list[str], data: str | None = None, test:
                         progress)
     reports = export_and_score(test_dir, out, models, scale)
     body = summarise_noises(reports, left_out) | {"scale": scale, "training_seconds": seconds,
-                                           "seconds": round(time.monotonic() - t0, 1),
-                                           "data": str(trainval), "test": str(test_dir)}
+                                                  "seconds": round(time.monotonic() - t0, 1),
+                                                  "data": str(trainval), "test": str(test_dir)}
     atomic_write(out / "loso.json", json.dumps(body, indent=1))
     return body
