@@ -39,16 +39,19 @@ def test_the_stats_say_how_many_frames_were_dropped_and_where(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_main_graph_beside_a_cpu_hog_drops_frames_and_keeps_hints_fresh():
-    """A hog pinned to core 0 for the whole run: the graph gets slower, but frames are dropped at the
-    chain's entry instead of queueing, and every hint the autopilot receives is fresh."""
+def test_the_main_graph_beside_a_cpu_hog_drops_only_at_the_entry_and_keeps_hints_fresh():
+    """A hog pinned to core 0 for the whole run: what the slowed chain cannot take is dropped at its
+    entry instead of queueing, and every hint the autopilot receives is fresh. How many frames that is
+    depends on the host (none on a fast one: the chain then keeps up beside the hog); that each frame
+    offered is either finished or counted at the entry does not. The entry drops themselves are made
+    certain by test_the_stats_say_how_many_frames_were_dropped_and_where."""
     from edge.bench.pipeline import main_graph
 
     m = main_graph(12.0, hog_core=0)
     assert m["hog_ran_throughout"]
     entry = m["drops_by_edge"].get("synthetic->cleanup", 0)
-    assert entry > 0, m["drops_by_edge"]
-    assert m["source_frames"] == m["chain_frames"] + entry
+    assert m["source_frames"] == m["chain_frames"] + entry, m
+    assert m["source_frames"] >= 0.8 * 30 * 12, m  # the paced source kept (near) its 30 Hz beside the hog
     # past the chain only the newest-frame sinks may drop (a slow overlay writer, say), never the recorder
     assert set(m["drops_by_edge"]) - {"synthetic->cleanup"} <= {"infer->zenoh", "infer->mavlink", "infer->overlay"}
     assert m["obstacle_distance_rx_hz"] >= 5.0, m

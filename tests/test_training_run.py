@@ -90,6 +90,33 @@ def test_config_errors_name_the_key(toy, tmp_path):
         config_mod.load(bad)
 
 
+def test_spread_keeps_the_order_and_reaches_both_ends():
+    from training.data import spread
+
+    assert spread(list(range(10)), 3) == [0, 4, 9] and spread(list(range(10)), 2) == [0, 9]
+    assert spread([1, 2], 5) == [1, 2] and spread(list(range(7)), 7) == list(range(7))
+
+
+def test_validation_subset_holds_every_species_of_the_split(toy, tmp_path, monkeypatch):
+    """schedule.val_frames takes frames spread over the split: its first frames would be the first
+    species' alone, and a left-out species' run would validate on another run's trees."""
+    import training.train as train_mod
+
+    seen = []
+
+    def record(model, ds, refs, *args):
+        seen.extend(refs)
+        return {}
+
+    monkeypatch.setattr(train_mod, "evaluate_frames", record)
+    t = Trainer(make(cfg_dict(toy, tmp_path, "val-spread")), progress=False)
+    assert [r.species for r in t.test_refs] == ["species0"] * 3 + ["species1"] * 3
+    t.validate(torch.nn.Identity(), "full", 0, save=False)
+    assert [r.species for r in seen] == ["species0", "species1"]  # val_frames = 2
+    assert [(r.species, r.index) for r in seen] == [(t.test_refs[0].species, t.test_refs[0].index),
+                                                    (t.test_refs[-1].species, t.test_refs[-1].index)]
+
+
 @pytest.mark.slow
 def test_sync_run_writes_run_directory(toy, tmp_path):
     cfg = make(cfg_dict(toy, tmp_path, "sync6", schedule={"epochs": 2}))
@@ -195,9 +222,13 @@ def test_resume_reproduces_the_same_weights(toy, tmp_path, how):
     assert [e["epoch"] for e in m["epochs"]] == [0, 1]
 
 
-def test_train_cli_stopped_by_sigterm_says_where_and_resumes(toy, tmp_path):
+@pytest.mark.parametrize("signals", [1, 2], ids=["once", "twice-at-once"])
+def test_train_cli_stopped_by_sigterm_says_where_and_resumes(toy, tmp_path, signals):
+    """Twice at once is how a process group's stop reaches a recipe under `train recipe-loso` (the
+    group's signal and the job's own): still one stop, with its checkpoint."""
     import re
     import signal
+    import time
 
     from conftest import PY, Lines
 
@@ -209,7 +240,9 @@ def test_train_cli_stopped_by_sigterm_says_where_and_resumes(toy, tmp_path):
     err = Lines(p.stderr)
     try:
         err.wait_for(lambda line: "checkpoint: full epoch" in line, timeout=240)
-        p.send_signal(signal.SIGTERM)
+        for _ in range(signals):
+            p.send_signal(signal.SIGTERM)
+            time.sleep(0.01)
         rc = p.wait(timeout=120)
     finally:
         p.kill()
@@ -326,3 +359,26 @@ def test_init_from_seeds_the_fused_model_and_names_what_does_not_fit(toy, tmp_pa
         make(cfg_dict(toy, tmp_path, "x", model={"arch": "edge_lite", "init_from": str(tmp_path / "nope.pt")}))
     with pytest.raises(ValueError, match=r"model\.fine_head: only edge_lite"):
         make(cfg_dict(toy, tmp_path, "x", model={"arch": "rgb_hha", "fine_head": True}))
+
+
+def test_a_stop_signal_repeated_later_acts_as_it_would_have():
+    """After the stop's own repeats, a further signal is the operator insisting (a second Ctrl-C):
+    the handler before ours acts on it, here SIGTERM's default, which ends the process."""
+    import signal
+
+    code = """
+import os, signal, time
+from training.stopping import StopSignals
+s = StopSignals()
+s.REPEAT_S = 0.3
+s.install()
+os.kill(os.getpid(), signal.SIGTERM); os.kill(os.getpid(), signal.SIGTERM)
+print("asked", signal.Signals(s.signum).name, flush=True)
+time.sleep(0.5)
+os.kill(os.getpid(), signal.SIGTERM)
+time.sleep(5)
+print("survived", flush=True)
+"""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.stdout.split() == ["asked", "SIGTERM"], (p.stdout, p.stderr)
+    assert p.returncode == -signal.SIGTERM

@@ -116,7 +116,8 @@ class ScheduleSection:
     num_workers: int = 0
     #: stop an epoch after this many steps (0 = the whole training set)
     max_steps_per_epoch: int = 0
-    #: validate on at most this many test frames per epoch (0 = all)
+    #: validate on at most this many of the validation frames per epoch, evenly spaced over the split
+    #: so that every species and instance is in them (0 = all)
     val_frames: int = 0
     #: BatchNorm layers keep their running statistics and train only their affine part: for
     #: fine-tuning a trained model (e.g. one recovered from a bundle) with small batches

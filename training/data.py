@@ -121,16 +121,16 @@ def split(refs: list[FrameRef], cfg: SplitConfig) -> tuple[list[FrameRef], list[
             else:
                 tr, te = frames, []
             if cfg.max_per_instance:
-                te = _spread(te, cfg.max_per_instance)
+                te = spread(te, cfg.max_per_instance)
                 if not cfg.train_frames_total:
-                    tr = _spread(tr, cfg.max_per_instance)
+                    tr = spread(tr, cfg.max_per_instance)
             if tr and (cfg.train_species is None or species in cfg.train_species):
                 train_sets.append(tr)
             test += te
     if cfg.train_frames_total and train_sets:
         # the remainder goes to the first pairs, one frame each, so the total is exact where frames allow
         per, extra = divmod(cfg.train_frames_total, len(train_sets))
-        train_sets = [_spread(tr, per + (i < extra)) for i, tr in enumerate(train_sets)]
+        train_sets = [spread(tr, per + (i < extra)) for i, tr in enumerate(train_sets)]
     return [r for tr in train_sets for r in tr], test
 
 
@@ -149,7 +149,9 @@ def _natural(name: str):
     return (0, int(name), "") if name.isdigit() else (1, 0, name)
 
 
-def _spread(frames: list, n: int) -> list:
+def spread(frames: list, n: int) -> list:
+    """N of FRAMES evenly spaced over the list, in its order (all of them when there are no more than N):
+    a subset of an index sorted by species and instance then holds every species and instance."""
     if len(frames) <= n:
         return frames
     idx = np.linspace(0, len(frames) - 1, n).round().astype(int)

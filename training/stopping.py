@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import signal
 import threading
+import time
 from pathlib import Path
 
 
@@ -20,15 +21,20 @@ class TrainingStopped(Exception):
 
 
 class StopSignals:
-    """SIGTERM and SIGINT, while installed, only ask the run to stop (``signum``); the first one puts
-    the handlers that were there before back, so a second signal acts as it would have. Installed
-    from the main thread of a single process only: signal handlers exist in the main thread, and
-    under DDP the ranks would stop at different batches."""
+    """SIGTERM and SIGINT, while installed, only ask the run to stop (``signum``). The same stop often
+    arrives twice at once: a process group's signal (Ctrl-C, ``kill -- -PGID``, a service manager's
+    stop) reaches a recipe both directly and forwarded by the job above it. So a signal within
+    ``REPEAT_S`` of the first is that same stop; a later one acts as it would have without these
+    handlers (a second Ctrl-C ends the run at once). Installed from the main thread of a single
+    process only: signal handlers exist in the main thread, and under DDP the ranks would stop at
+    different batches."""
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
+    REPEAT_S = 2.0
 
     def __init__(self) -> None:
         self.signum: int | None = None
+        self._first = 0.0
         self._previous: dict = {}
 
     def install(self, enabled: bool = True) -> "StopSignals":
@@ -37,8 +43,14 @@ class StopSignals:
         return self
 
     def _request(self, signum, frame) -> None:
-        self.signum = signum
+        now = time.monotonic()
+        if self.signum is None:
+            self.signum, self._first = signum, now
+            return
+        if now - self._first < self.REPEAT_S:
+            return
         self.restore()
+        signal.raise_signal(signum)
 
     def restore(self) -> None:
         for s, handler in self._previous.items():

@@ -12,8 +12,9 @@ Run directory (OUT/NAME):
 
 A stop signal (SIGTERM as a service manager or a machine's shutdown sends it, SIGINT as Ctrl-C) is
 honoured at the next batch boundary: the position is checkpointed and the run raises TrainingStopped, so
-a stopped session loses the batch in flight, not the minutes since the last checkpoint. A second signal
-acts as it would have without the run (the default: the process ends at once).
+a stopped session loses the batch in flight, not the minutes since the last checkpoint. A signal within
+StopSignals.REPEAT_S of the first is the same stop; a later one acts as it would have without the run
+(the default: the process ends at once).
 
 Phases: sync = ["full"]; async = ["rgb", "depth", "fused"]. Resume skips finished phases
 and continues a phase where its last checkpoint stopped: after its last completed epoch,
@@ -46,7 +47,7 @@ from edge.progress import Progress
 
 from . import models
 from .config import TrainConfig, to_toml
-from .data import SampleConfig, class_table, index_frames, split, summarize_refs
+from .data import SampleConfig, class_table, index_frames, split, spread, summarize_refs
 from .dataset import DepthCache, SegDataset
 from .depth_encoding import depth_encoder, depth_noise, encoder_ranges
 from .metrics import Evaluator
@@ -407,7 +408,7 @@ class Trainer:
     def validate(self, model, phase: str, epoch: int, save: bool = True, refs=None) -> dict | None:
         refs = self.test_refs if refs is None else refs
         if self.cfg.schedule.val_frames:
-            refs = refs[: self.cfg.schedule.val_frames]
+            refs = spread(refs, self.cfg.schedule.val_frames)
         if not refs:
             return None
         model.to(self.device)
