@@ -361,6 +361,26 @@ def test_init_from_seeds_the_fused_model_and_names_what_does_not_fit(toy, tmp_pa
         make(cfg_dict(toy, tmp_path, "x", model={"arch": "rgb_hha", "fine_head": True}))
 
 
+def test_a_stop_repeated_after_the_run_ended_is_still_the_same_stop():
+    """A toy run can checkpoint and end before the forwarded copy of its group's signal arrives:
+    putting the handlers back waits out the repeat window, so that copy does not kill the process."""
+    code = """
+import os, signal, threading, time
+from training.stopping import StopSignals
+s = StopSignals()
+s.REPEAT_S = 0.5
+s.install()
+os.kill(os.getpid(), signal.SIGTERM)
+threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGTERM)).start()
+t0 = time.monotonic()
+s.restore()
+print("restored", signal.getsignal(signal.SIGTERM) == signal.SIG_DFL, time.monotonic() - t0 >= 0.3, flush=True)
+"""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, (p.returncode, p.stderr)
+    assert p.stdout.split() == ["restored", "True", "True"], p.stdout
+
+
 def test_a_stop_signal_repeated_later_acts_as_it_would_have():
     """After the stop's own repeats, a further signal is the operator insisting (a second Ctrl-C):
     the handler before ours acts on it, here SIGTERM's default, which ends the process."""

@@ -53,6 +53,11 @@ class StopSignals:
         signal.raise_signal(signum)
 
     def restore(self) -> None:
+        """Puts the handlers before ours back. After a stop, not before its repeats are over: a run
+        can checkpoint and end within the milliseconds between the group's signal and the forwarded
+        one, and that repeat must not meet the default handler and kill the process on its way out."""
+        if self.signum is not None and self._previous:
+            time.sleep(max(0.0, self._first + self.REPEAT_S - time.monotonic()))
         for s, handler in self._previous.items():
             signal.signal(s, handler)
         self._previous = {}
