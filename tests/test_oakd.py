@@ -8,6 +8,7 @@ the hardware boundary only (the UsbBackend's find/open); everything behind that 
 import datetime
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -219,13 +220,17 @@ def test_replay_through_depthai_reproduces_the_recorded_frames(session, tmp_path
     assert src.live is False  # a replay is lossless
     summary = run_source(src, tmp_path / "rec")
     rec = open_recording(tmp_path / "rec")
-    # depthai's replay may cut the last groups when its streams end (two on a loaded machine);
-    # whatever arrives is the recording's head, in order (checked frame by frame below)
-    assert 10 <= len(rec) <= 12 and summary["frames"] == len(rec)
+    # depthai's replay may cut the last groups when its streams end (two on a loaded machine), and a
+    # busy machine can lose a pair inside depthai's queue, counted; what arrives is in order, whole
+    idx = [fake_index(rec.load(i).frame, 12) for i in range(len(rec))]
+    assert idx[0] == 0 and idx == sorted(set(idx)), idx
+    skipped = idx[-1] + 1 - len(idx)
+    assert summary["stages"]["oakd"]["counters"].get("skipped_frames", 0) == skipped
+    assert 10 <= len(rec) + skipped <= 12 and summary["frames"] == len(rec)
     intr = conv.intrinsics_from_calibration(calibration(), W, H)
     for i in range(len(rec)):
         f = rec.load(i).frame
-        bgr, mm = scene_frame(i)  # the k-th replayed frame is the k-th recorded one, in order
+        bgr, mm = scene_frame(idx[i])
         assert f.seq == i
         assert np.array_equal(f.rgb, bgr[..., ::-1])
         valid = mm > 0
@@ -281,9 +286,9 @@ class StandInBackend:
                               platform="stand-in", meta={"width": W, "height": H, "fps": cfg.fps})
 
 
-def fake_index(frame):
+def fake_index(frame, frames=40):
     """Which FakeCamera frame this is (its colour is unique per index)."""
-    for i in range(40):
+    for i in range(frames):
         if np.array_equal(frame.rgb, scene_frame(i)[0][..., ::-1]):
             return i
     raise AssertionError("unknown frame")
@@ -319,6 +324,25 @@ def test_unplug_reconnects_with_backoff_and_counts_the_gap(tmp_path):
     assert gap >= (0.5 + 0.05 + 0.1) * 1e9
     assert counts.counts["gap_ms"] == int(gap / 1e6)
     assert counts.counts["gap_frames"] == round(gap * 30.0 / 1e9) - 1
+
+
+def test_frames_the_host_queue_let_go_are_counted(tmp_path):
+    """A reader that falls behind the camera gets its newest pairs (depthai's queue keeps four) and the
+    count of the colour frames it never saw, from the device's frame numbers."""
+    backend = StandInBackend(frames_per_session=(30,), absent_polls=0)
+    src = OakdSource(OakdConfig(fps=30.0, min_depth_m=0.0, frame_timeout_s=2.0), backend=backend)
+    counts = Counter()
+    src.open(StageContext(name="oakd", count=counts))
+    frames = [src.read()]
+    time.sleep(0.5)  # about 15 frames made meanwhile
+    frames += [src.read() for _ in range(6)]
+    src.close()
+    idx = [fake_index(f) for f in frames]
+    assert idx == sorted(set(idx)), idx
+    skipped = idx[-1] - idx[0] + 1 - len(idx)
+    assert skipped >= 5, idx
+    assert counts.counts["skipped_frames"] == skipped
+    assert [f.seq for f in frames] == list(range(len(frames)))
 
 
 @pytest.mark.slow
@@ -384,6 +408,10 @@ def test_record_replayed_oak_session_and_sigterm_closes_cleanly(tmp_path):
     assert "oakd: pipeline stopped, device closed" in stderr
     rec = open_recording(out)
     assert 3 <= len(rec) < 90  # stopped part-way, and what was recorded is complete and readable
-    last = rec.load(len(rec) - 1).frame
-    bgr, _ = scene_frame(len(rec) - 1)
-    assert np.array_equal(last.rgb, bgr[..., ::-1])
+    # depthai paces the replay at the recording's 30 Hz; what its queue let go while this machine was
+    # busy is missing from the recording and counted, and every frame recorded is a replayed one, whole
+    idx = [fake_index(rec.load(i).frame, 90) for i in range(len(rec))]
+    assert idx[0] == 0 and idx == sorted(set(idx)), idx
+    skipped = idx[-1] + 1 - len(idx)
+    counted = re.search(r"skipped_frames=(\d+)", stderr)
+    assert (int(counted.group(1)) if counted else 0) >= skipped, (idx, stderr)

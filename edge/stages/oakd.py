@@ -2,8 +2,9 @@
 
 Live by default (the graph feeds it with the 'latest' policy). With ``replay = DIR`` it
 plays a session recorded with ``record_mcap = DIR`` through depthai's own ReplayMessage
-nodes, no device needed; a replay is lossless (the 'block' policy), paced by depthai at
-the recorded rate.
+nodes, no device needed, paced by depthai at the recorded rate; the graph behind a replay is
+lossless (the 'block' policy). Pairs that depthai's host queue let go before this source read
+them (it keeps the newest, live or replayed) are counted (skipped_frames).
 
 The device is probed with getAllAvailableDevices() before anything is opened, so a
 missing camera fails in about a second with a clear message instead of depthai's 11 s
@@ -131,6 +132,7 @@ class OakdSource:
             self.ctx.count("imu_uncalibrated", 1)
         self.gravity = GravityFilter(self.cfg.gravity_tau_s, rotation)
         self.mono_to_wall_ns = meta.get("mono_to_wall_ns")
+        self._device_seq: int | None = None  # each (re)opened pipeline numbers its frames afresh
         with self._lock:
             self._streams = streams
         self.ctx.log.info("oakd: streaming %dx%d at %.0f fps (%s)", w, h, self.fps, streams.platform)
@@ -199,6 +201,12 @@ class OakdSource:
             self.ctx.count("gap_ms", int(gap / 1e6))
             self.ctx.count("gap_frames", missed_frames(gap, self.fps))
             self._gap_started_ns = None
+        # depthai's host queue keeps the newest pairs when this thread falls behind (a replay's too:
+        # its pace is the recording's), and the colour frames' numbers are what tell how many it let go
+        device_seq = int(rgb_msg.getSequenceNum())
+        if self._device_seq is not None and device_seq > self._device_seq + 1:
+            self.ctx.count("skipped_frames", device_seq - self._device_seq - 1)
+        self._device_seq = device_seq
         frame = frame_from_messages(rgb_msg, depth_msg, self.intrinsics, seq=self._seq, source_id=self.cfg.source_id,
                                     t_capture_ns=t_capture, t_wall_ns=t_wall, gravity=g,
                                     min_depth_m=self.cfg.min_depth_m, max_depth_m=self.cfg.max_depth_m)
