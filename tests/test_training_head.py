@@ -80,6 +80,47 @@ def test_a_head_without_residual_gives_the_logits_and_drops_the_stride4_upsampli
         models.ModelSpec("edge_lite", 6, 3, fine_residual=False).validate()
 
 
+def test_a_stem_joins_the_head_at_stride_2_and_starts_as_no_change():
+    onnx = pytest.importorskip("onnx")
+    kw = dict(pretrained=False, fine_head=True, fine_width2=8, fine_width1=4, rgb_scale=0.5)
+    torch.manual_seed(0)
+    net = models.build(models.ModelSpec("edge_lite", 6, 3, fine_stem=6, **kw)).eval()
+    torch.nn.init.normal_(net.refine.out.weight)
+    rgb, depth = torch.rand(1, 3, 37, 45), torch.rand(1, 3, 37, 45)
+    assert net.refine.stem(rgb).shape == (1, 4, 19, 23)  # the image at stride 2, the head's full-size width
+    with torch.no_grad():
+        before = net(rgb, depth)
+        for p in net.refine.stem.parameters():  # the path's last conv is zero: the stem cannot matter yet
+            p.add_(torch.randn_like(p))
+        assert torch.equal(net(rgb, depth), before)
+    # ... but it trains: the zero conv has a gradient at once, and then the stem has one too
+    loss = net(rgb, depth).logsumexp(1).mean()
+    loss.backward()
+    assert net.refine.stem_mix[1].weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        torch.nn.init.normal_(net.refine.stem_mix[1].weight)
+    net.zero_grad()
+    net(rgb, depth).logsumexp(1).mean().backward()
+    assert net.refine.stem[0].weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        assert not torch.equal(net(rgb, depth), before)
+
+    def convs(m):
+        f = io.BytesIO()
+        torch.onnx.export(m, (rgb, depth), f, opset_version=17, dynamo=False)
+        return [n for n in onnx.load_from_string(f.getvalue()).graph.node if n.op_type == "Conv"]
+
+    plain = models.build(models.ModelSpec("edge_lite", 6, 3, **kw)).eval()
+    # five convs more: the strided 3x3, the stem's depthwise and pointwise, the mix's two
+    assert len(convs(net)) - len(convs(plain)) == 5
+    assert any(a.name == "strides" and list(a.ints) == [2, 2] and n.input[1].startswith("refine.stem.0")
+               for n in convs(net) for a in n.attribute)
+    with pytest.raises(ValueError, match="fine_stem: a path into the fine head; it needs fine_head"):
+        models.ModelSpec("edge_lite", 6, 3, fine_stem=8).validate()
+    with pytest.raises(ValueError, match="fine_stem: expected 0 .none. to 64 channels, got 65"):
+        models.ModelSpec("edge_lite", 6, 3, fine_head=True, fine_stem=65).validate()
+
+
 def test_config_errors_of_head_training_name_the_key(toy, tmp_path, base):
     with pytest.raises(ValueError, match=r"schedule\.trainable: expected all or fine_head, got 'head'"):
         cfg(toy, tmp_path, "x", model=EDGE, schedule={"trainable": "head"})
@@ -114,6 +155,35 @@ def test_a_narrower_head_trains_alone_on_the_trained_model(toy, tmp_path, base):
     assert frozen and all(torch.equal(new[k], old[k]) for k in frozen)
     assert new["refine.out.weight"].shape == (6, 4, 1, 1) and new["refine.out.weight"].abs().sum() > 0
     assert not torch.equal(new["refine.image.1.running_mean"], torch.zeros(4))  # the head's own BN learns
+
+
+def test_layers_new_to_a_loaded_model_train_at_their_own_rate(toy, tmp_path, base):
+    from training.train import phase_optimizer
+
+    c = cfg(toy, tmp_path, "stem", model={**EDGE, "fine_stem": 4, "init_from": str(base)},
+            schedule={"lr": 0.001, "lr_fresh": 0.05, "freeze_bn": True})
+    t = Trainer(c, progress=False)
+    start = t.start_model("full", {})
+    stem = {n for n, _ in start.named_parameters() if n.startswith("refine.stem")}
+    assert len(stem) == 10 and t.fresh["full"] == stem  # the file supplies everything else
+    opt = phase_optimizer("full", start, c, t.fresh["full"])
+    groups = {g["name"]: g for g in opt.param_groups}
+    assert {k: g["lr"] for k, g in groups.items()} == {"all": 0.001, "fresh": 0.05}
+    by_id = {id(p): n for n, p in start.named_parameters()}
+    assert {by_id[id(p)] for p in groups["fresh"]["params"]} == stem
+    assert len(groups["all"]["params"]) + len(stem) == len(list(start.parameters()))
+    rd = Path(t.run()["run_dir"])
+    new = _state(rd / "model.pt")
+    assert new["refine.stem_mix.1.weight"].abs().sum() > 0  # the zero conv has moved
+    # without lr_fresh one group holds every parameter at lr, as before
+    plain = cfg(toy, tmp_path, "stem-plain", model={**EDGE, "fine_stem": 4, "init_from": str(base)},
+                schedule={"lr": 0.001})
+    tp = Trainer(plain, progress=False)
+    m = tp.start_model("full", {})
+    assert [(g["name"], g["lr"]) for g in phase_optimizer("full", m, plain, tp.fresh["full"]).param_groups] == \
+        [("all", 0.001)]
+    with pytest.raises(ValueError, match=r"schedule\.lr_fresh: must be >= 0, got -1"):
+        cfg(toy, tmp_path, "x", model=EDGE, schedule={"lr_fresh": -1.0})
 
 
 def test_a_head_of_the_same_widths_is_taken_from_the_file(toy, tmp_path, base):

@@ -105,6 +105,9 @@ class ScheduleSection:
     lr_depth: float = 1e-4
     lr_rgb_encoder: float = 1e-3
     lr_rest: float = 1e-2
+    #: sync mode with model.init_from: the rate of the tensors the file does not hold (layers new
+    #: to the model, which start from nothing while the rest is already trained); 0 = lr
+    lr_fresh: float = 0.0
     #: a step decay: from this epoch of each phase on (0 = never), every rate is multiplied by
     #: lr_drop_factor. A function of the epoch, so a resumed or extended run gets the same rates.
     lr_drop_epoch: int = 0
@@ -223,7 +226,7 @@ class TrainConfig:
             raise ValueError(f"schedule.weighting: expected median_frequency or none, got {s.weighting!r}")
         if s.batch_size < 1:
             raise ValueError(f"schedule.batch_size: expected >= 1, got {s.batch_size}")
-        for k in ("lr", "lr_depth", "lr_rgb_encoder", "lr_rest"):
+        for k in ("lr", "lr_depth", "lr_rgb_encoder", "lr_rest", "lr_fresh"):
             if getattr(s, k) < 0:
                 raise ValueError(f"schedule.{k}: must be >= 0, got {getattr(s, k)}")
         try:

@@ -46,6 +46,11 @@ class ModelSpec:
     fine_residual: bool = True
     #: edge_lite with fine_head: the kernel of the head's conv over the full-size image, 3 or 1
     fine_image_kernel: int = 3
+    #: edge_lite with fine_head: channels of a shallow path over the full-size image at stride 2
+    #: (a strided 3x3 conv and a depthwise-separable one) whose features join the head between its
+    #: stride-4 and full-resolution steps; 0 = none. With rgb_scale 0.5 the encoder never sees the
+    #: image at full size, and thin twigs are lost in its 2x2 average.
+    fine_stem: int = 0
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -70,6 +75,10 @@ class ModelSpec:
             raise ValueError("fine_width2, fine_width1: the fine head's widths need fine_head")
         if (not self.fine_residual or self.fine_image_kernel != 3) and not self.fine_head:
             raise ValueError("fine_residual, fine_image_kernel: options of the fine head; they need fine_head")
+        if self.fine_stem and not self.fine_head:
+            raise ValueError("fine_stem: a path into the fine head; it needs fine_head")
+        if not 0 <= self.fine_stem <= 64:
+            raise ValueError(f"fine_stem: expected 0 (none) to 64 channels, got {self.fine_stem}")
         if self.fine_image_kernel not in (1, 3):
             raise ValueError(f"fine_image_kernel: expected 3 or 1, got {self.fine_image_kernel}")
         if not (1 <= self.fine_width1 <= 64 and 1 <= self.fine_width2 <= 64):

@@ -116,10 +116,18 @@ def phases_of(cfg: TrainConfig) -> list[tuple[str, int]]:
     return [("rgb", s.epochs_rgb), ("depth", s.epochs_depth), ("fused", s.epochs_fused)]
 
 
-def param_groups(phase: str, model, cfg: TrainConfig) -> list[dict]:
+def param_groups(phase: str, model, cfg: TrainConfig, fresh: frozenset = frozenset()) -> list[dict]:
+    """The optimizer's groups. ``fresh``: names of the parameters model.init_from did not supply,
+    which train at schedule.lr_fresh when it is set."""
     s = cfg.schedule
+    params = [(n, p) for n, p in model.named_parameters() if p.requires_grad or s.trainable != "fine_head"]
+    if phase != "fused" and s.lr_fresh and any(n in fresh for n, _ in params):
+        name = "fine_head" if s.trainable == "fine_head" else "all"
+        return [g for g in ({"params": [p for n, p in params if n not in fresh], "lr": s.lr, "name": name},
+                            {"params": [p for n, p in params if n in fresh], "lr": s.lr_fresh, "name": "fresh"})
+                if g["params"]]
     if s.trainable == "fine_head":
-        return [{"params": [p for p in model.parameters() if p.requires_grad], "lr": s.lr, "name": "fine_head"}]
+        return [{"params": [p for _, p in params], "lr": s.lr, "name": "fine_head"}]
     if phase != "fused":
         return [{"params": list(model.parameters()), "lr": s.lr, "name": "all"}]
     g = model.lr_groups()
@@ -186,6 +194,8 @@ class Trainer:
         self.data = TrainingData(cfg, encoder, noise, eval_noise)
         self.train_refs, self.test_refs = self.data.train_refs, self.data.test_refs
         self.progress = progress and self.dist.main
+        #: per phase, the parameters model.init_from did not supply (schedule.lr_fresh)
+        self.fresh: dict[str, frozenset] = {}
         s = cfg.schedule
         if s.trainable == "fine_head" and not cfg.model.init_from:
             raise ValueError("schedule.trainable: fine_head trains the head of a trained model: set model.init_from")
@@ -259,6 +269,7 @@ class Trainer:
         head_only = self.cfg.schedule.trainable == "fine_head"
         if phase in ("fused", "full") and self.cfg.model.init_from:
             fresh = init_from_file(model, Path(self.cfg.model.init_from), fresh_prefix=FINE_HEAD if head_only else "")
+            self.fresh[phase] = frozenset(fresh)
             log.info("model.init_from %s: %d tensors start fresh%s", self.cfg.model.init_from, len(fresh),
                      f" ({', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''})" if fresh else "")
         if head_only:
@@ -304,7 +315,7 @@ class Trainer:
     def train_phase(self, phase: str, model, epochs: int, weights):
         model.to(self.device)
         model.to(memory_format=self.memory_format)
-        opt = phase_optimizer(phase, model, self.cfg)
+        opt = phase_optimizer(phase, model, self.cfg, self.fresh.get(phase, frozenset()))
         base_lr = [g["lr"] for g in opt.param_groups]
         last = self.ckpt(phase, "last")
         start, position = resume_phase(phase, last, model, opt)
@@ -444,9 +455,9 @@ def phase_complete(phase: str, last: Path, final: Path, epochs: int) -> bool:
     return final.stat().st_mtime >= last.stat().st_mtime  # finals written before "epochs" was kept
 
 
-def phase_optimizer(phase: str, model, cfg: TrainConfig) -> torch.optim.SGD:
+def phase_optimizer(phase: str, model, cfg: TrainConfig, fresh: frozenset = frozenset()) -> torch.optim.SGD:
     s = cfg.schedule
-    groups = param_groups(phase, model, cfg)
+    groups = param_groups(phase, model, cfg, fresh)
     return torch.optim.SGD([{k: v for k, v in g.items()} for g in groups], lr=s.lr, momentum=s.momentum,
                            weight_decay=s.weight_decay)
 

@@ -53,7 +53,8 @@ def build(spec: ModelSpec) -> nn.Module:
         return FineLateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes,
                               stride2_channels=Lite0Encoder.STRIDE2_CHANNELS, fusion_kernel=spec.fusion_kernel,
                               rgb_scale=spec.rgb_scale, head_widths=(spec.fine_width2, spec.fine_width1),
-                              residual=spec.fine_residual, image_kernel=spec.fine_image_kernel)
+                              residual=spec.fine_residual, image_kernel=spec.fine_image_kernel,
+                              stem_width=spec.fine_stem)
     return LateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes, fusion_kernel=spec.fusion_kernel)
 
 

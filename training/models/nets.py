@@ -118,7 +118,7 @@ class FineRefinement(nn.Module):
     """
 
     def __init__(self, fused_channels: int, stride2_channels: int, num_classes: int,
-                 width2: int = 24, width1: int = 16, image_kernel: int = 3) -> None:
+                 width2: int = 24, width1: int = 16, image_kernel: int = 3, stem_width: int = 0) -> None:
         super().__init__()
         self.project = nn.Sequential(nn.Conv2d(fused_channels, width2, 1, bias=False), nn.BatchNorm2d(width2))
         self.lateral2 = nn.Sequential(nn.Conv2d(stride2_channels, width2, 1, bias=False), nn.BatchNorm2d(width2))
@@ -129,10 +129,26 @@ class FineRefinement(nn.Module):
         self.out = nn.Conv2d(width1, num_classes, 1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        self.stem = self.stem_mix = None
+        if stem_width:
+            # No BatchNorm here: a fine-tune that freezes the loaded model's statistics
+            # (schedule.freeze_bn) would freeze fresh ones at mean 0, variance 1 as well.
+            self.stem = nn.Sequential(nn.Conv2d(3, stem_width, 3, stride=2, padding=1), nn.ReLU(inplace=True),
+                                      nn.Conv2d(stem_width, stem_width, 3, padding=1, groups=stem_width),
+                                      nn.Conv2d(stem_width, width1, 1))
+            self.stem_mix = nn.Sequential(nn.Conv2d(width1, width1, 3, padding=1, groups=width1),
+                                          nn.Conv2d(width1, width1, 1))
+            # the path's output starts at zero, so a model given a stem starts from its predictions
+            nn.init.zeros_(self.stem_mix[1].weight)
+            nn.init.zeros_(self.stem_mix[1].bias)
 
     def forward(self, fused: torch.Tensor, stride2: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
         x = F.relu(_upsample_to(self.project(fused), stride2) + self.lateral2(stride2))
         x = self.mix2(x)
+        if self.stem is not None:
+            s = self.stem(rgb)
+            x = _upsample_to(x, s)
+            x = x + self.stem_mix(F.relu(x + s))
         x = F.relu(_upsample_to(x, rgb) + self.image(rgb))
         return self.out(self.mix1(x))
 
@@ -149,12 +165,12 @@ class FineLateFusion(LateFusion):
     def __init__(self, rgb_branch: nn.Module, depth_branch: nn.Module, num_classes: int,
                  fusion_channels: int = 64, stride2_channels: int = 16, fusion_kernel: int = 3,
                  rgb_scale: float = 1.0, head_widths: tuple[int, int] = (24, 16), residual: bool = True,
-                 image_kernel: int = 3) -> None:
+                 image_kernel: int = 3, stem_width: int = 0) -> None:
         super().__init__(rgb_branch, depth_branch, num_classes, fusion_channels, fusion_kernel, rgb_scale)
         if not hasattr(rgb_branch, "forward_fine"):
             raise ValueError(f"fine head: the RGB branch ({type(rgb_branch).__name__}) has no stride-2 features")
         self.refine = FineRefinement(fusion_channels, stride2_channels, num_classes, *head_widths,
-                                     image_kernel=image_kernel)
+                                     image_kernel=image_kernel, stem_width=stem_width)
         self.residual = bool(residual)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
