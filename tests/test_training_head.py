@@ -121,6 +121,44 @@ def test_a_stem_joins_the_head_at_stride_2_and_starts_as_no_change():
         models.ModelSpec("edge_lite", 6, 3, fine_head=True, fine_stem=65).validate()
 
 
+def test_a_strided_stem_starts_as_the_block_mean_and_the_3x3_stem(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from training.train import init_from_file
+
+    kw = dict(pretrained=False, fine_head=True, fine_width2=8, fine_width1=4, rgb_scale=0.5, depth_pool=4)
+    torch.manual_seed(0)
+    mean = models.build(models.ModelSpec("edge_lite", 6, 3, **kw)).eval()
+    for m in mean.modules():  # trained-looking statistics, so that every layer matters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            torch.nn.init.uniform_(m.running_mean, -0.5, 0.5)
+            torch.nn.init.uniform_(m.running_var, 0.5, 2.0)
+    torch.nn.init.normal_(mean.refine.out.weight)
+    torch.save({"model": mean.state_dict()}, tmp_path / "mean.pt")
+    conv = models.build(models.ModelSpec("edge_lite", 6, 3, rgb_downsample="conv", **kw)).eval()
+    assert conv.rgb_branch.encoder._conv_stem.kernel_size == (6, 6) and conv.rgb_pool == 1
+    assert init_from_file(conv, tmp_path / "mean.pt") == []
+    rgb, depth = torch.rand(2, 3, 48, 64) * 2 - 1, torch.rand(2, 3, 48, 64)
+    with torch.no_grad():
+        np.testing.assert_allclose(conv(rgb, depth).numpy(), mean(rgb, depth).numpy(), rtol=0, atol=2e-4)
+        # and the kernel is free to learn what the mean cannot hold: changed, it changes the output
+        conv.rgb_branch.encoder._conv_stem.weight.add_(torch.randn(32, 3, 6, 6))
+        assert (conv(rgb, depth) - mean(rgb, depth)).abs().max() > 1e-2
+
+    def pools(m):
+        f = io.BytesIO()
+        torch.onnx.export(m, (rgb, depth), f, opset_version=17, dynamo=False)
+        return [n.op_type for n in onnx.load_from_string(f.getvalue()).graph.node].count("AveragePool")
+
+    assert (pools(mean), pools(conv)) == (2, 1)  # the depth branch's pool stays
+    with pytest.raises(ValueError, match="rgb_downsample: expected mean or conv, got 'max'"):
+        models.ModelSpec("edge_lite", 6, 3, fine_head=True, rgb_scale=0.5, rgb_downsample="max").validate()
+    with pytest.raises(ValueError, match="rgb_downsample: conv .* needs rgb_scale = 0.5, got 1.0"):
+        models.ModelSpec("edge_lite", 6, 3, fine_head=True, rgb_downsample="conv").validate()
+    with pytest.raises(ValueError, match=r"stem_from_pooled: expected a 3x3 kernel, got shape \(32, 3, 5, 5\)"):
+        from training.models.efficientnet_lite import stem_from_pooled
+        stem_from_pooled(torch.zeros(32, 3, 5, 5))
+
+
 def test_config_errors_of_head_training_name_the_key(toy, tmp_path, base):
     with pytest.raises(ValueError, match=r"schedule\.trainable: expected all or fine_head, got 'head'"):
         cfg(toy, tmp_path, "x", model=EDGE, schedule={"trainable": "head"})

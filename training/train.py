@@ -46,6 +46,7 @@ import torch.nn.functional as F
 from edge.progress import Progress
 
 from . import models
+from .models.efficientnet_lite import stem_from_pooled
 from .config import TrainConfig, to_toml
 from .data import SampleConfig, class_table, index_frames, split, spread, summarize_refs
 from .dataset import DepthCache, SegDataset
@@ -790,6 +791,12 @@ def init_from_file(model: torch.nn.Module, path: Path, fresh_prefix: str = "") -
             # input as the kxk did, so a model whose fusion conv shrinks starts close to the old one
             state[k] = v.sum(dim=(2, 3), keepdim=True)
             log.info("model.init_from: %s: %dx%d kernel summed into 1x1", k, v.shape[2], v.shape[3])
+            continue
+        if v.ndim == 4 and v.shape[-2:] == (3, 3) and own[k].shape == (*v.shape[:2], 6, 6):
+            # the 3x3 stride-2 stem after a 2x2 block mean, as the 6x6 stride-4 stem that
+            # replaces both (model.rgb_downsample = "conv"): the same function to start from
+            state[k] = stem_from_pooled(v)
+            log.info("model.init_from: %s: 3x3 stem after the 2x2 mean spread into 6x6", k)
             continue
         raise ValueError(f"model.init_from: {path}: {k} has shape {tuple(v.shape)}, this model {tuple(own[k].shape)}")
     model.load_state_dict(state, strict=False)

@@ -26,7 +26,7 @@ from .segnet import SegNetFeatures
 
 def rgb_branch(spec: ModelSpec) -> nn.Module:
     if spec.arch == "edge_lite":
-        b = Lite0Features(3)
+        b = Lite0Features(3, stem_stride=4 if spec.rgb_downsample == "conv" else 2)
         if spec.pretrained and lite0_weights_available():
             b.encoder.load_imagenet()
         return b
@@ -52,7 +52,9 @@ def build(spec: ModelSpec) -> nn.Module:
     if spec.fine_head:
         return FineLateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes,
                               stride2_channels=Lite0Encoder.STRIDE2_CHANNELS, fusion_kernel=spec.fusion_kernel,
-                              rgb_scale=spec.rgb_scale, head_widths=(spec.fine_width2, spec.fine_width1),
+                              # a strided stem halves the size itself: the branch reads the full image
+                              rgb_scale=1.0 if spec.rgb_downsample == "conv" else spec.rgb_scale,
+                              head_widths=(spec.fine_width2, spec.fine_width1),
                               residual=spec.fine_residual, image_kernel=spec.fine_image_kernel,
                               stem_width=spec.fine_stem)
     return LateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes, fusion_kernel=spec.fusion_kernel)

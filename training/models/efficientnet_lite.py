@@ -54,9 +54,14 @@ class Lite0Encoder(nn.Module):
     SKIP_CHANNELS = (24, 40, 112, 320)
     STRIDE2_CHANNELS = LITE0_STAGES[0][4]
 
-    def __init__(self, in_channels: int = 3) -> None:
+    def __init__(self, in_channels: int = 3, stem_stride: int = 2) -> None:
         super().__init__()
-        self._conv_stem = nn.Conv2d(in_channels, STEM, 3, 2, padding=1, bias=False)
+        if stem_stride not in (2, 4):
+            raise ValueError(f"stem_stride: expected 2 or 4, got {stem_stride}")
+        # Stride 4: a 6x6 kernel, which holds the 3x3 stride-2 stem applied after a 2x2 block mean
+        # exactly (stem_from_pooled), so the encoder reads a full-size image at half-size cost.
+        k, pad = (3, 1) if stem_stride == 2 else (6, 2)
+        self._conv_stem = nn.Conv2d(in_channels, STEM, k, stem_stride, padding=pad, bias=False)
         self._bn0 = _bn(STEM)
         blocks = []
         self.taps = []  # block indices whose output is a skip feature
@@ -100,10 +105,21 @@ class Lite0Encoder(nn.Module):
         stem = sd["_conv_stem.weight"]
         cin = own["_conv_stem.weight"].shape[1]
         if cin != stem.shape[1]:
-            sd["_conv_stem.weight"] = stem.mean(dim=1, keepdim=True).repeat(1, cin, 1, 1)
+            sd["_conv_stem.weight"] = stem = stem.mean(dim=1, keepdim=True).repeat(1, cin, 1, 1)
+        if own["_conv_stem.weight"].shape[-1] == 6:
+            sd["_conv_stem.weight"] = stem_from_pooled(stem)
         used = {k: v for k, v in sd.items() if k in own}
         self.load_state_dict(used, strict=True)
         return sorted(set(sd) - set(used))
+
+
+def stem_from_pooled(weight: torch.Tensor) -> torch.Tensor:
+    """The 6x6 stride-4 kernel equal to a 2x2 block mean followed by ``weight``'s 3x3 stride-2
+    conv (padding 1, on an image whose sides the block divides): each tap spread over the 2x2
+    block it reads, a quarter each."""
+    if weight.ndim != 4 or weight.shape[-2:] != (3, 3):
+        raise ValueError(f"stem_from_pooled: expected a 3x3 kernel, got shape {tuple(weight.shape)}")
+    return weight.repeat_interleave(2, dim=2).repeat_interleave(2, dim=3) / 4
 
 
 def lite0_weights_available() -> bool:
@@ -138,17 +154,19 @@ class Lite0Features(nn.Module):
     """Lite0 encoder + light decoder: features at 1/4 of the input size, or at 1/(4 * pool)
     when the input is average-pooled by ``pool`` first. The pooling has no parameters, so a
     checkpoint of the unpooled branch loads as is (the edge model's depth branch: HHA is
-    smooth, the thin parts come from the RGB branch, and at pool 2 it costs a quarter)."""
+    smooth, the thin parts come from the RGB branch, and at pool 2 it costs a quarter).
+    ``stem_stride`` 4: the encoder's stem reads the full-size image with a 6x6 kernel at stride 4
+    (Lite0Encoder), features at 1/8 as with pool 2, but learned from every pixel."""
 
-    def __init__(self, in_channels: int = 3, width: int = 64, pool: int = 1) -> None:
+    def __init__(self, in_channels: int = 3, width: int = 64, pool: int = 1, stem_stride: int = 2) -> None:
         super().__init__()
         if pool < 1:
             raise ValueError(f"pool: expected >= 1, got {pool}")
-        self.encoder = Lite0Encoder(in_channels)
+        self.encoder = Lite0Encoder(in_channels, stem_stride)
         self.decoder = LightDecoder(width=width)
         self.out_channels = width
         self.pool = int(pool)
-        self.out_stride = 4 * self.pool
+        self.out_stride = 4 * self.pool * stem_stride // 2
 
     def forward(self, x):
         if self.pool > 1:
