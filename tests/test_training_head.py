@@ -136,7 +136,9 @@ def test_a_strided_stem_starts_as_the_block_mean_and_the_3x3_stem(tmp_path):
     torch.save({"model": mean.state_dict()}, tmp_path / "mean.pt")
     conv = models.build(models.ModelSpec("edge_lite", 6, 3, rgb_downsample="conv", **kw)).eval()
     assert conv.rgb_branch.encoder._conv_stem.kernel_size == (6, 6) and conv.rgb_pool == 1
-    assert init_from_file(conv, tmp_path / "mean.pt") == []
+    reshaped = []
+    assert init_from_file(conv, tmp_path / "mean.pt", reshaped=reshaped) == []
+    assert reshaped == ["rgb_branch.encoder._conv_stem.weight"]  # what schedule.lr_fresh trains at its rate
     rgb, depth = torch.rand(2, 3, 48, 64) * 2 - 1, torch.rand(2, 3, 48, 64)
     with torch.no_grad():
         np.testing.assert_allclose(conv(rgb, depth).numpy(), mean(rgb, depth).numpy(), rtol=0, atol=2e-4)

@@ -105,8 +105,9 @@ class ScheduleSection:
     lr_depth: float = 1e-4
     lr_rgb_encoder: float = 1e-3
     lr_rest: float = 1e-2
-    #: sync mode with model.init_from: the rate of the tensors the file does not hold (layers new
-    #: to the model, which start from nothing while the rest is already trained); 0 = lr
+    #: sync mode with model.init_from: the rate of the tensors the file does not hold as they are
+    #: (layers new to the model, and those made from a tensor of another shape: a kxk conv summed
+    #: into 1x1, a 3x3 stem spread into 6x6), which start afresh while the rest is trained; 0 = lr
     lr_fresh: float = 0.0
     #: a step decay: from this epoch of each phase on (0 = never), every rate is multiplied by
     #: lr_drop_factor. A function of the epoch, so a resumed or extended run gets the same rates.

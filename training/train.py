@@ -118,8 +118,8 @@ def phases_of(cfg: TrainConfig) -> list[tuple[str, int]]:
 
 
 def param_groups(phase: str, model, cfg: TrainConfig, fresh: frozenset = frozenset()) -> list[dict]:
-    """The optimizer's groups. ``fresh``: names of the parameters model.init_from did not supply,
-    which train at schedule.lr_fresh when it is set."""
+    """The optimizer's groups. ``fresh``: names of the parameters model.init_from did not supply
+    as they are, which train at schedule.lr_fresh when it is set."""
     s = cfg.schedule
     params = [(n, p) for n, p in model.named_parameters() if p.requires_grad or s.trainable != "fine_head"]
     if phase != "fused" and s.lr_fresh and any(n in fresh for n, _ in params):
@@ -269,8 +269,11 @@ class Trainer:
         model = self.new_model(phase, done)
         head_only = self.cfg.schedule.trainable == "fine_head"
         if phase in ("fused", "full") and self.cfg.model.init_from:
-            fresh = init_from_file(model, Path(self.cfg.model.init_from), fresh_prefix=FINE_HEAD if head_only else "")
-            self.fresh[phase] = frozenset(fresh)
+            reshaped: list[str] = []
+            fresh = init_from_file(model, Path(self.cfg.model.init_from), fresh_prefix=FINE_HEAD if head_only else "",
+                                   reshaped=reshaped)
+            # a tensor made from one of another shape is a new layer's start, not a trained layer
+            self.fresh[phase] = frozenset(fresh) | frozenset(reshaped)
             log.info("model.init_from %s: %d tensors start fresh%s", self.cfg.model.init_from, len(fresh),
                      f" ({', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''})" if fresh else "")
         if head_only:
@@ -758,13 +761,15 @@ def _atomic_torch(path: Path, obj) -> None:
 FINE_HEAD = "refine."
 
 
-def init_from_file(model: torch.nn.Module, path: Path, fresh_prefix: str = "") -> list[str]:
+def init_from_file(model: torch.nn.Module, path: Path, fresh_prefix: str = "",
+                   reshaped: list | None = None) -> list[str]:
     """Copy the tensors of ``path`` (a run's model.pt, a PHASE-*.pt checkpoint or a bare state
     dict) into ``model``; returns the model's keys the file lacks, which keep their fresh
     values. A key the model does not have, or a shape that differs, is an error that names it:
     the file is then of another architecture. With ``fresh_prefix``, the module under it is
     taken from the file only when every one of its tensors fits; otherwise all of it starts fresh
-    (a head of other widths than the file's)."""
+    (a head of other widths than the file's). ``reshaped``, when given, receives the keys made
+    from a tensor of another shape (a kxk kernel summed into 1x1, a 3x3 stem spread into 6x6)."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or foreign file: torch raises pickle/zip errors of many kinds
@@ -790,12 +795,16 @@ def init_from_file(model: torch.nn.Module, path: Path, fresh_prefix: str = "") -
             # a kxk conv into a 1x1 slot: the sum over its taps answers a locally constant
             # input as the kxk did, so a model whose fusion conv shrinks starts close to the old one
             state[k] = v.sum(dim=(2, 3), keepdim=True)
+            if reshaped is not None:
+                reshaped.append(k)
             log.info("model.init_from: %s: %dx%d kernel summed into 1x1", k, v.shape[2], v.shape[3])
             continue
         if v.ndim == 4 and v.shape[-2:] == (3, 3) and own[k].shape == (*v.shape[:2], 6, 6):
             # the 3x3 stride-2 stem after a 2x2 block mean, as the 6x6 stride-4 stem that
             # replaces both (model.rgb_downsample = "conv"): the same function to start from
             state[k] = stem_from_pooled(v)
+            if reshaped is not None:
+                reshaped.append(k)
             log.info("model.init_from: %s: 3x3 stem after the 2x2 mean spread into 6x6", k)
             continue
         raise ValueError(f"model.init_from: {path}: {k} has shape {tuple(v.shape)}, this model {tuple(own[k].shape)}")
