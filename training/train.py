@@ -46,12 +46,12 @@ import torch.nn.functional as F
 from edge.progress import Progress
 
 from . import models
-from .models.efficientnet_lite import stem_from_pooled
 from .config import TrainConfig, to_toml
 from .data import SampleConfig, class_table, index_frames, split, spread, summarize_refs
 from .dataset import DepthCache, SegDataset
 from .depth_encoding import depth_encoder, depth_noise, encoder_ranges
 from .metrics import Evaluator
+from .models.efficientnet_lite import stem_from_pooled
 from .stopping import StopSignals, TrainingStopped
 from .weights import PixelCounter, median_frequency_weights
 
