@@ -224,6 +224,8 @@ def test_layers_new_to_a_loaded_model_train_at_their_own_rate(toy, tmp_path, bas
         [("all", 0.001)]
     with pytest.raises(ValueError, match=r"schedule\.lr_fresh: must be >= 0, got -1"):
         cfg(toy, tmp_path, "x", model=EDGE, schedule={"lr_fresh": -1.0})
+    with pytest.raises(ValueError, match=r"schedule\.lr_fresh: .* needs schedule\.mode = \"sync\" and model\.init_from"):
+        cfg(toy, tmp_path, "x", model=EDGE, schedule={"lr_fresh": 0.01})
 
 
 def test_a_head_of_the_same_widths_is_taken_from_the_file(toy, tmp_path, base):

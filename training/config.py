@@ -230,6 +230,9 @@ class TrainConfig:
         for k in ("lr", "lr_depth", "lr_rgb_encoder", "lr_rest", "lr_fresh"):
             if getattr(s, k) < 0:
                 raise ValueError(f"schedule.{k}: must be >= 0, got {getattr(s, k)}")
+        if s.lr_fresh and (s.mode != "sync" or not self.model.init_from):
+            raise ValueError("schedule.lr_fresh: the rate of the tensors a start file lacks; it needs "
+                             "schedule.mode = \"sync\" and model.init_from")
         try:
             self.model_spec.validate()
         except ValueError as exc:

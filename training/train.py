@@ -195,7 +195,7 @@ class Trainer:
         self.data = TrainingData(cfg, encoder, noise, eval_noise)
         self.train_refs, self.test_refs = self.data.train_refs, self.data.test_refs
         self.progress = progress and self.dist.main
-        #: per phase, the parameters model.init_from did not supply (schedule.lr_fresh)
+        #: per phase, the parameters model.init_from did not supply as they are (schedule.lr_fresh)
         self.fresh: dict[str, frozenset] = {}
         s = cfg.schedule
         if s.trainable == "fine_head" and not cfg.model.init_from:
