@@ -152,13 +152,37 @@ def test_a_strided_stem_starts_as_the_block_mean_and_the_3x3_stem(tmp_path):
         return [n.op_type for n in onnx.load_from_string(f.getvalue()).graph.node].count("AveragePool")
 
     assert (pools(mean), pools(conv)) == (2, 1)  # the depth branch's pool stays
-    with pytest.raises(ValueError, match="rgb_downsample: expected mean or conv, got 'max'"):
+    with pytest.raises(ValueError, match="rgb_downsample: expected mean, conv or block0, got 'max'"):
         models.ModelSpec("edge_lite", 6, 3, fine_head=True, rgb_scale=0.5, rgb_downsample="max").validate()
     with pytest.raises(ValueError, match="rgb_downsample: conv .* needs rgb_scale = 0.5, got 1.0"):
         models.ModelSpec("edge_lite", 6, 3, fine_head=True, rgb_downsample="conv").validate()
     with pytest.raises(ValueError, match=r"stem_from_pooled: expected a 3x3 kernel, got shape \(32, 3, 5, 5\)"):
         from training.models.efficientnet_lite import stem_from_pooled
         stem_from_pooled(torch.zeros(32, 3, 5, 5))
+
+
+def test_an_encoder_halving_after_its_first_block_gives_the_head_full_size_features(tmp_path):
+    from training.train import init_from_file
+
+    kw = dict(pretrained=False, fine_head=True, fine_width2=8, fine_width1=4, rgb_scale=0.5, depth_pool=4)
+    mean = models.build(models.ModelSpec("edge_lite", 6, 3, **kw)).eval()
+    torch.save({"model": mean.state_dict()}, tmp_path / "mean.pt")
+    block0 = models.build(models.ModelSpec("edge_lite", 6, 3, rgb_downsample="block0", **kw)).eval()
+    reshaped = []
+    assert init_from_file(block0, tmp_path / "mean.pt", reshaped=reshaped) == [] and reshaped == []
+    rgb, depth = torch.rand(1, 3, 48, 64), torch.rand(1, 3, 48, 64)
+    with torch.no_grad():
+        s_mean, f_mean = mean.rgb_branch.forward_fine(mean.rgb_input(rgb))
+        s_block0, f_block0 = block0.rgb_branch.forward_fine(block0.rgb_input(rgb))
+        # the stride-2 skip at half the input's size, not a quarter; the deep features as before
+        assert (s_mean.shape[-2:], s_block0.shape[-2:]) == ((12, 16), (24, 32))
+        assert f_block0.shape == f_mean.shape == (1, 64, 6, 8)
+        assert block0(rgb, depth).shape == (1, 6, 48, 64)
+        # the skip is the stem and first block applied to the full-size image itself
+        x = torch.nn.functional.relu6(block0.rgb_branch.encoder._bn0(block0.rgb_branch.encoder._conv_stem(rgb)))
+        torch.testing.assert_close(block0.rgb_branch.encoder._blocks[0](x), s_block0)
+    with pytest.raises(ValueError, match="rgb_downsample: block0 .* needs rgb_scale = 0.5, got 1.0"):
+        models.ModelSpec("edge_lite", 6, 3, fine_head=True, rgb_downsample="block0").validate()
 
 
 def test_config_errors_of_head_training_name_the_key(toy, tmp_path, base):

@@ -38,7 +38,9 @@ class ModelSpec:
     #: edge_lite with rgb_scale 0.5: how the RGB branch gets to half size. "mean": a 2x2 block
     #: mean of the image before the encoder; "conv": the encoder's stem reads the full-size image
     #: with a 6x6 stride-4 kernel, which a model given it starts as that mean followed by the 3x3
-    #: stride-2 stem, and which can learn to keep what the mean averages away (1-2 px twigs)
+    #: stride-2 stem, and which can learn to keep what the mean averages away (1-2 px twigs);
+    #: "block0": the stem and the first block run on the full-size image (the fine head's
+    #: stride-2 skip then comes from it) and their output is block-averaged for the rest
     rgb_downsample: str = "mean"
     #: edge_lite with fine_head: the head's channels at stride 2 and at full resolution. The
     #: full-resolution convs and the upsampling into them are most of the head's cost, which
@@ -76,11 +78,11 @@ class ModelSpec:
             raise ValueError(f"rgb_scale: only 0.5, and only for edge_lite with fine_head (its full-resolution "
                              f"head restores the detail), got {self.rgb_scale} for {self.arch}"
                              f"{'' if self.fine_head else ' without fine_head'}")
-        if self.rgb_downsample not in ("mean", "conv"):
-            raise ValueError(f"rgb_downsample: expected mean or conv, got {self.rgb_downsample!r}")
-        if self.rgb_downsample == "conv" and self.rgb_scale != 0.5:
-            raise ValueError("rgb_downsample: conv replaces the half-size RGB input's block mean; it needs "
-                             f"rgb_scale = 0.5, got {self.rgb_scale}")
+        if self.rgb_downsample not in ("mean", "conv", "block0"):
+            raise ValueError(f"rgb_downsample: expected mean, conv or block0, got {self.rgb_downsample!r}")
+        if self.rgb_downsample != "mean" and self.rgb_scale != 0.5:
+            raise ValueError(f"rgb_downsample: {self.rgb_downsample} replaces the half-size RGB input's block "
+                             f"mean; it needs rgb_scale = 0.5, got {self.rgb_scale}")
         if (self.fine_width2, self.fine_width1) != (24, 16) and not self.fine_head:
             raise ValueError("fine_width2, fine_width1: the fine head's widths need fine_head")
         if (not self.fine_residual or self.fine_image_kernel != 3) and not self.fine_head:

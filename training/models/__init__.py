@@ -24,9 +24,14 @@ from .nets import BranchNet, FineLateFusion, LateFusion, ScaledInput
 from .segnet import SegNetFeatures
 
 
+#: model.rgb_downsample -> where the RGB encoder halves the full-size image itself ("mean": it
+#: reads the image block-averaged instead, LateFusion.rgb_input)
+RGB_HALVE = {"mean": "", "conv": "stem", "block0": "block0"}
+
+
 def rgb_branch(spec: ModelSpec) -> nn.Module:
     if spec.arch == "edge_lite":
-        b = Lite0Features(3, stem_stride=4 if spec.rgb_downsample == "conv" else 2)
+        b = Lite0Features(3, halve=RGB_HALVE[spec.rgb_downsample])
         if spec.pretrained and lite0_weights_available():
             b.encoder.load_imagenet()
         return b
@@ -52,8 +57,8 @@ def build(spec: ModelSpec) -> nn.Module:
     if spec.fine_head:
         return FineLateFusion(rgb_branch(spec), depth_branch(spec), spec.num_classes,
                               stride2_channels=Lite0Encoder.STRIDE2_CHANNELS, fusion_kernel=spec.fusion_kernel,
-                              # a strided stem halves the size itself: the branch reads the full image
-                              rgb_scale=1.0 if spec.rgb_downsample == "conv" else spec.rgb_scale,
+                              # an encoder that halves the image itself reads it at full size
+                              rgb_scale=spec.rgb_scale if spec.rgb_downsample == "mean" else 1.0,
                               head_widths=(spec.fine_width2, spec.fine_width1),
                               residual=spec.fine_residual, image_kernel=spec.fine_image_kernel,
                               stem_width=spec.fine_stem)

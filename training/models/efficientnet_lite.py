@@ -54,14 +54,20 @@ class Lite0Encoder(nn.Module):
     SKIP_CHANNELS = (24, 40, 112, 320)
     STRIDE2_CHANNELS = LITE0_STAGES[0][4]
 
-    def __init__(self, in_channels: int = 3, stem_stride: int = 2) -> None:
+    #: where an encoder that reads a full-size image halves it beyond its own strides ("" = nowhere)
+    HALVE = ("", "stem", "block0")
+
+    def __init__(self, in_channels: int = 3, halve: str = "") -> None:
         super().__init__()
-        if stem_stride not in (2, 4):
-            raise ValueError(f"stem_stride: expected 2 or 4, got {stem_stride}")
-        # Stride 4: a 6x6 kernel, which holds the 3x3 stride-2 stem applied after a 2x2 block mean
-        # exactly (stem_from_pooled), so the encoder reads a full-size image at half-size cost.
-        k, pad = (3, 1) if stem_stride == 2 else (6, 2)
-        self._conv_stem = nn.Conv2d(in_channels, STEM, k, stem_stride, padding=pad, bias=False)
+        if halve not in self.HALVE:
+            raise ValueError(f"halve: expected one of {', '.join(map(repr, self.HALVE))}, got {halve!r}")
+        # "stem": a 6x6 stride-4 stem, which holds the 3x3 stride-2 stem applied after a 2x2 block
+        # mean exactly (stem_from_pooled). "block0": a 2x2 block mean after the first block, so the
+        # stem and that block (the stride-2 features) see the full-size image and the rest costs
+        # what it costs on the half-size one.
+        self.halve = halve
+        k, stride, pad = (6, 4, 2) if halve == "stem" else (3, 2, 1)
+        self._conv_stem = nn.Conv2d(in_channels, STEM, k, stride, padding=pad, bias=False)
         self._bn0 = _bn(STEM)
         blocks = []
         self.taps = []  # block indices whose output is a skip feature
@@ -86,6 +92,8 @@ class Lite0Encoder(nn.Module):
             x = block(x)
             if i == 0:
                 stride2 = x
+                if self.halve == "block0":
+                    x = block_mean(x, 2)
             if i in self.taps:
                 feats.append(x)
         return stride2, feats
@@ -155,18 +163,18 @@ class Lite0Features(nn.Module):
     when the input is average-pooled by ``pool`` first. The pooling has no parameters, so a
     checkpoint of the unpooled branch loads as is (the edge model's depth branch: HHA is
     smooth, the thin parts come from the RGB branch, and at pool 2 it costs a quarter).
-    ``stem_stride`` 4: the encoder's stem reads the full-size image with a 6x6 kernel at stride 4
-    (Lite0Encoder), features at 1/8 as with pool 2, but learned from every pixel."""
+    ``halve`` (Lite0Encoder): the encoder itself halves the input, at its stem or after its first
+    block; features at 1/8 as with pool 2, learned from every pixel."""
 
-    def __init__(self, in_channels: int = 3, width: int = 64, pool: int = 1, stem_stride: int = 2) -> None:
+    def __init__(self, in_channels: int = 3, width: int = 64, pool: int = 1, halve: str = "") -> None:
         super().__init__()
         if pool < 1:
             raise ValueError(f"pool: expected >= 1, got {pool}")
-        self.encoder = Lite0Encoder(in_channels, stem_stride)
+        self.encoder = Lite0Encoder(in_channels, halve)
         self.decoder = LightDecoder(width=width)
         self.out_channels = width
         self.pool = int(pool)
-        self.out_stride = 4 * self.pool * stem_stride // 2
+        self.out_stride = 4 * self.pool * (2 if halve else 1)
 
     def forward(self, x):
         if self.pool > 1:
