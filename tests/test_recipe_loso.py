@@ -82,9 +82,9 @@ def test_job_trains_exports_scores_and_resumes_as_done(toy, tmp_path):
     body = json.loads(arborseg(*args, timeout=900, check=True).stdout.strip().splitlines()[-1])
     runs = out / "loso-recipe" / "runs"
     assert set(body["training_seconds"]) == {"all", "species0"}
-    assert tomllib.loads((runs / "recipe-joint-without-species0" / "config.toml").read_text())["split"][
+    assert tomllib.loads((runs / "recipe-long-without-species0" / "config.toml").read_text())["split"][
         "train_species"] == ["species1", "species2"]
-    assert "train_species" not in tomllib.loads((runs / "recipe-joint" / "config.toml").read_text()).get("split", {})
+    assert "train_species" not in tomllib.loads((runs / "recipe-long" / "config.toml").read_text()).get("split", {})
     reports = {w: json.loads((out / "reports" / f"test-{w}.json").read_text()) for w in ("all", "species0")}
     for w, rep in reports.items():
         bundle = json.loads((out / "bundles" / w / "model.json").read_text())

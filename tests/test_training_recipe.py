@@ -1,4 +1,4 @@
-"""`arborseg train recipe`: the shipped model's five steps on toy data, each from the one before,
+"""`arborseg train recipe`: the shipped model's six steps on toy data, each from the one before,
 leaving a species out, and a second run that finds everything done."""
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from conftest import arborseg  # noqa: E402
 # measures no time and binds no fixed port: `make test` runs it beside another module (pytest-xdist)
 pytestmark = pytest.mark.parallel
 
-STEPS = ("stride4", "fine", "fast", "head", "joint")
+STEPS = ("stride4", "fine", "fast", "head", "joint", "long")
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def _model(run):
     return torch.load(run / "model.pt", weights_only=True)
 
 
-def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tmp_path):
+def test_recipe_chains_its_steps_without_a_species_and_resumes_as_done(toy3, tmp_path):
     out = tmp_path / "out"
     args = ("train", "recipe", "--data", toy3, "--out", out, "--scale", "smoke", "--without", "species0",
             "--threads", "1", "--no-progress", "--cache", tmp_path / "cache")
@@ -45,7 +45,7 @@ def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tm
     init = {s: tomllib.loads((runs[s] / "config.toml").read_text())["model"]["init_from"] for s in STEPS}
     assert init == {"stride4": "", "fine": str(runs["stride4"] / "model.pt"),
                     "fast": str(runs["fine"] / "model.pt"), "head": str(runs["fast"] / "model.pt"),
-                    "joint": str(runs["head"] / "model.pt")}
+                    "joint": str(runs["head"] / "model.pt"), "long": str(runs["joint"] / "model.pt")}
     joint = tomllib.loads((runs["joint"] / "config.toml").read_text())["schedule"]
     assert (joint["trainable"], joint["distill_from"]) == ("all", str(runs["fast"] / "model.pt"))
     # step 2 trains only the fused phase: its branch phases are step 1's, byte for byte
@@ -62,10 +62,17 @@ def test_recipe_chains_four_steps_without_a_species_and_resumes_as_done(toy3, tm
     final = _model(runs["joint"])
     assert final["meta"]["spec"]["fine_width1"] == 8
     assert not torch.equal(final["model"]["fusion.0.weight"], head["model"]["fusion.0.weight"])
+    # step 6: every layer again, from the labels alone, BatchNorm statistics as step 5 left them
+    long = tomllib.loads((runs["long"] / "config.toml").read_text())["schedule"]
+    assert (long["trainable"], long["distill_from"], long["freeze_bn"], long["lr"]) == ("all", "", True, 0.002)
+    last = _model(runs["long"])
+    assert not torch.equal(last["model"]["fusion.0.weight"], final["model"]["fusion.0.weight"])
+    bn = [k for k in last["model"] if k.endswith("running_mean")]
+    assert bn and all(torch.equal(last["model"][k], final["model"][k]) for k in bn)
     stamps = {s: (r / "model.pt").stat().st_mtime_ns for s, r in runs.items()}
     p = arborseg(*args, timeout=300, check=True)
     assert {s: (r / "model.pt").stat().st_mtime_ns for s, r in runs.items()} == stamps  # nothing retrained
-    assert "[1/5]" not in p.stdout
+    assert "[1/6]" not in p.stdout
 
 
 def test_recipe_errors_are_one_line(toy3, tmp_path):

@@ -1,6 +1,6 @@
 """The shipped model's training recipe as one resumable command (`arborseg train recipe`).
 
-Five runs, each started from the one before (docs/results.md, "How the shipped model is trained"):
+Six runs, each started from the one before (docs/results.md, "How the shipped model is trained"):
 
 1. ``stride4``: the late-fusion network at output stride 4 (2 x EfficientNet-Lite0, the RGB one
    from ImageNet weights), the paper's asynchronous schedule: RGB net, depth net, then fused;
@@ -10,7 +10,8 @@ Five runs, each started from the one before (docs/results.md, "How the shipped m
    quarter-size HHA, 1x1 fusion), every layer fine-tuned jointly from step 2's model;
 4. ``head``: the narrower full-resolution head trained alone on step 3's model, from the labels
    and step 3's predictions;
-5. ``joint``: every layer of step 4's model fine-tuned jointly, still learning step 3's predictions.
+5. ``joint``: every layer of step 4's model fine-tuned jointly, still learning step 3's predictions;
+6. ``long``: every layer of step 5's model fine-tuned again for eight epochs, from the labels alone.
 
 With ``without``, every step trains on the other species only (leave one species out): the
 recipe's model that has never seen that species. A finished step (its model.pt) is skipped; a
@@ -23,7 +24,9 @@ import time
 from pathlib import Path
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
-STEPS = ("stride4", "fine", "fast", "head", "joint")
+STEPS = ("stride4", "fine", "fast", "head", "joint", "long")
+#: the step whose model the recipe ends with
+LAST = STEPS[-1]
 
 #: overrides of every step at each scale ("shipped": as the shipped model was trained)
 SCALES = {
@@ -66,6 +69,9 @@ def step_configs(data: str, out: Path, species: list[str], without: str | None =
                                           "schedule": {"distill_from": model["fast"], "trainable": "all",
                                                        "freeze_bn": True, "lr": 0.002, "epochs": 2,
                                                        "lr_drop_epoch": 1}}),
+        "long": ("edge_fast_head.toml", {"model": {"init_from": model["joint"]},
+                                         "schedule": {"trainable": "all", "freeze_bn": True, "lr": 0.002,
+                                                      "epochs": 8, "lr_drop_epoch": 0}}),
     }
     out_cfgs = []
     for s in STEPS:

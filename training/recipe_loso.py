@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+from .recipe import LAST
+
 #: the depth each bundle is scored with: the report's file suffix -> `arborseg eval` arguments
 NOISES = {"": (), "-kinect": ("--noise", "kinect")}
 
@@ -82,7 +84,7 @@ def generate_data(out: Path, scale: str, workers: int) -> tuple[Path, Path]:
 
 def run_name(model: str) -> str:
     """The recipe's last run for MODEL (ALL, or the species it leaves out)."""
-    return "recipe-joint" if model == ALL else f"recipe-joint-without-{model}"
+    return f"recipe-{LAST}" if model == ALL else f"recipe-{LAST}-without-{model}"
 
 
 def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads: int, workers: int,
