@@ -1,5 +1,6 @@
 """Training runs end to end on tiny analytic recordings: run dir, async LR groups, resume, DDP."""
 import json
+import logging
 import os
 import socket
 import subprocess
@@ -288,12 +289,19 @@ def test_ddp_on_cpu_with_gloo_world_size_2(toy, tmp_path):
 
 
 @pytest.mark.slow
-def test_step_decay_of_the_learning_rates_by_epoch_and_across_a_resume(toy, tmp_path):
+def test_step_decay_of_the_learning_rates_by_epoch_and_across_a_resume(toy, tmp_path, caplog):
     sched = {"mode": "async", "epochs_rgb": 1, "epochs_depth": 1, "epochs_fused": 2, "lr_drop_epoch": 1,
              "lr_drop_factor": 0.1, "max_steps_per_epoch": 1}
-    Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=dict(sched, epochs_fused=1))), progress=False).run()
+    with caplog.at_level(logging.WARNING, logger="arborseg.train"):
+        Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=dict(sched, epochs_fused=1))), progress=False).run()
+    # a drop from the second epoch of a one-epoch phase never happens, and the log says so for each phase
+    never = [r.getMessage() for r in caplog.records if "never drops" in r.getMessage()]
+    assert [m.split(":")[0] for m in never] == ["phase rgb", "phase depth", "phase fused"], never
+    caplog.clear()
     # extended by a second fused epoch: it runs at a tenth of every rate, whatever the checkpoint held
-    Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=sched)), progress=False).run()
+    with caplog.at_level(logging.WARNING, logger="arborseg.train"):
+        Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=sched)), progress=False).run()
+    assert not [r for r in caplog.records if "never drops" in r.getMessage()]
     ep = [e for e in json.loads((tmp_path / "decay" / "metrics.json").read_text())["epochs"] if e["phase"] == "fused"]
     assert [e["epoch"] for e in ep] == [0, 1]
     for name, rate in ep[0]["lr"].items():

@@ -109,8 +109,9 @@ class ScheduleSection:
     #: (layers new to the model, and those made from a tensor of another shape: a kxk conv summed
     #: into 1x1, a 3x3 stem spread into 6x6), which start afresh while the rest is trained; 0 = lr
     lr_fresh: float = 0.0
-    #: a step decay: from this epoch of each phase on (0 = never), every rate is multiplied by
-    #: lr_drop_factor. A function of the epoch, so a resumed or extended run gets the same rates.
+    #: a step decay: from this epoch of each phase on, counting from 0 (0 = never; 3 = the fourth
+    #: epoch on), every rate is multiplied by lr_drop_factor. A function of the epoch, so a resumed
+    #: or extended run gets the same rates.
     lr_drop_epoch: int = 0
     lr_drop_factor: float = 0.1
     momentum: float = 0.9

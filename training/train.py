@@ -325,6 +325,10 @@ class Trainer:
         start, position = resume_phase(phase, last, model, opt)
         net = training_wrapper(model, self.cfg, self.dist, self.device)
         ds = self.dataset(self.train_refs, train=True)
+        drop = self.cfg.schedule.lr_drop_epoch
+        if start < epochs and drop >= epochs and self.dist.main:
+            log.warning("phase %s: schedule.lr_drop_epoch = %d counts epochs from 0, and this phase has %d: "
+                        "its rate never drops", phase, drop, epochs)
         for epoch in range(start, epochs):
             set_epoch_rates(opt, base_lr, self.cfg.schedule, epoch)
             pos = self.train_epoch(net, opt, ds, phase, epoch, epochs, weights, model,
