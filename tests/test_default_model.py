@@ -1,10 +1,10 @@
 """The bundled default model (models/default) on the bundled recording (data/demo), through the real graph.
 
 Floor: 0.80 total accuracy on tree pixels (trunk, branch, twig, leaf; the paper's measure). Why that number:
-the shipped INT8 model reaches 0.819 on the held-out test instances (six unseen trees, clean depth, through
-the edge graph; docs/results.md) and 0.852 here; data/demo is sassafras instance 0, a tree whose other
+the shipped INT8 model reaches 0.823 on the held-out test instances (six unseen trees, clean depth, through
+the edge graph; docs/results.md) and 0.862 here; data/demo is sassafras instance 0, a tree whose other
 viewpoints were in the training set, replayed with Kinect v2 noise, so it should not score below the
-held-out figure by much. 0.80 is 2 points under that figure and well above what a model that only knows
+held-out figure by much. 0.80 is 2.3 points under that figure and well above what a model that only knows
 leaves would get (checked below). The same floor applies to the held-out evaluation written in model.json.
 The graph runs with onnxruntime's default (fused) kernels, so a bundle whose INT8 kernels saturate on the
 CPU at hand (0.752 here on an AVX2-only EPYC before its weights were bounded) fails it.
