@@ -44,7 +44,7 @@ def register_train(sub) -> None:
                                    "   |   arborseg train recipe-loso --out DIR --without SPECIES[,SPECIES...]",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", help="run config (TOML), or the word 'experiment', or the word 'recipe' (the shipped "
-                                  "model's five training steps, resumable), or 'recipe-loso' (the recipe on all "
+                                  "model's six training steps, resumable), or 'recipe-loso' (the recipe on all "
                                   "species and without each --without species, exported, scored: loso.json)")
     p.add_argument("experiment", nargs="?", help="with 'experiment': table2, table3, species or loso "
                                                    "(leave one species out)")
