@@ -294,11 +294,13 @@ def test_step_decay_of_the_learning_rates_by_epoch_and_across_a_resume(toy, tmp_
              "lr_drop_factor": 0.1, "max_steps_per_epoch": 1}
     with caplog.at_level(logging.WARNING, logger="arborseg.train"):
         Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=dict(sched, epochs_fused=1))), progress=False).run()
-    # a drop from the second epoch of a one-epoch phase never happens, and the log says so for each phase
+    # a drop from the second epoch, where every phase has one, never happens, and the log says so once
     never = [r.getMessage() for r in caplog.records if "never drops" in r.getMessage()]
-    assert [m.split(":")[0] for m in never] == ["phase rgb", "phase depth", "phase fused"], never
+    assert never == ["schedule.lr_drop_epoch = 1 counts epochs from 0, and the longest phase has 1: "
+                     "the rate never drops"], never
     caplog.clear()
-    # extended by a second fused epoch: it runs at a tenth of every rate, whatever the checkpoint held
+    # extended by a second fused epoch: it runs at a tenth of every rate, whatever the checkpoint held;
+    # the one-epoch rgb and depth phases keep their rate, which is no reason for the warning
     with caplog.at_level(logging.WARNING, logger="arborseg.train"):
         Trainer(make(cfg_dict(toy, tmp_path, "decay", schedule=sched)), progress=False).run()
     assert not [r for r in caplog.records if "never drops" in r.getMessage()]

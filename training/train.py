@@ -283,6 +283,10 @@ class Trainer:
 
     def run(self) -> dict:
         self.prepare_run_dir()
+        drop, longest = self.cfg.schedule.lr_drop_epoch, max(n for _, n in phases_of(self.cfg))
+        if drop >= longest > 0 and self.dist.main:
+            log.warning("schedule.lr_drop_epoch = %d counts epochs from 0, and the longest phase has %d: "
+                        "the rate never drops", drop, longest)
         weights = self.class_weights()
         done: dict = {}
         model = None
@@ -325,10 +329,6 @@ class Trainer:
         start, position = resume_phase(phase, last, model, opt)
         net = training_wrapper(model, self.cfg, self.dist, self.device)
         ds = self.dataset(self.train_refs, train=True)
-        drop = self.cfg.schedule.lr_drop_epoch
-        if start < epochs and drop >= epochs and self.dist.main:
-            log.warning("phase %s: schedule.lr_drop_epoch = %d counts epochs from 0, and this phase has %d: "
-                        "its rate never drops", phase, drop, epochs)
         for epoch in range(start, epochs):
             set_epoch_rates(opt, base_lr, self.cfg.schedule, epoch)
             pos = self.train_epoch(net, opt, ds, phase, epoch, epochs, weights, model,
