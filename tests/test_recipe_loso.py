@@ -46,10 +46,62 @@ def test_noisy_reports_get_rows_of_their_own_beside_the_clean_ones():
     assert body["kinect"]["mean_points"] == pytest.approx({"points": 2.0, "points_4class": -5.0})
 
 
+def _fake_recipes(monkeypatch, tmp_path, fail: str = "") -> Path:
+    """Each recipe a short real process that writes when it started and ended (FAIL's exits 3)."""
+    import sys
+
+    from training import recipe_loso
+
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    script = ("import pathlib, sys, time; m = sys.argv[-1] if '--without' in sys.argv else 'all'; "
+              f"f = pathlib.Path({str(marks)!r}) / m; f.write_text(repr(time.time())); time.sleep(1.5); "
+              f"f.write_text(f.read_text() + ' ' + repr(time.time())); sys.exit(3 if m == {fail!r} else 0)")
+    monkeypatch.setattr(recipe_loso, "arborseg_command", lambda *args: [sys.executable, "-c", script, *map(str, args)])
+    return marks
+
+
+def _spans(marks: Path) -> dict[str, tuple[float, float]]:
+    return {f.name: tuple(map(float, f.read_text().split())) for f in marks.iterdir()}
+
+
+def test_recipes_beyond_the_parallel_count_wait_for_a_free_slot(monkeypatch, tmp_path):
+    from training.recipe_loso import recipes_at_once, train_all
+
+    marks = _fake_recipes(monkeypatch, tmp_path)
+    done = tmp_path / "job" / "loso-recipe" / "runs" / "recipe-long-without-elm"
+    done.mkdir(parents=True)
+    (done / "model.pt").write_bytes(b"trained")
+    seconds = train_all(tmp_path / "data", tmp_path / "job", ["all", "oak", "elm", "ash"], "smoke", 1, 0,
+                        tmp_path / "cache", progress=False, parallel=2)
+    assert set(seconds) == {"all", "oak", "ash"}  # elm's recipe had finished: not started again
+    span = _spans(marks)
+    assert set(span) == {"all", "oak", "ash"}
+    assert span["oak"][0] < span["all"][1] and span["all"][0] < span["oak"][1]  # the first two side by side
+    assert span["ash"][0] >= min(span["all"][1], span["oak"][1])  # the third once one of them ended
+    assert all(seconds[m] >= 1.5 for m in seconds)
+    assert recipes_at_once(0, 5) == 5  # every core to each recipe (a GPU they share): all at once
+    assert recipes_at_once(1, 5) == max(1, len(__import__("os").sched_getaffinity(0)))
+    assert recipes_at_once(10**6, 5) == 1
+
+
+def test_a_failed_recipe_frees_its_slot_and_the_queue_trains_on(monkeypatch, tmp_path):
+    from training.recipe_loso import train_all
+
+    marks = _fake_recipes(monkeypatch, tmp_path, fail="oak")
+    with pytest.raises(JobError, match=r"^recipe oak: exit 3 \(log .*recipe-oak\.log\)$"):
+        train_all(tmp_path / "data", tmp_path / "job", ["oak", "elm"], "smoke", 1, 0, tmp_path / "cache",
+                  progress=False, parallel=1)
+    span = _spans(marks)
+    assert span["elm"][0] >= span["oak"][1]  # one at a time, in the order given
+    assert (tmp_path / "job" / "logs" / "recipe-elm.log").exists()
+
+
 def test_bad_arguments_are_one_line_errors(tmp_path):
     for args, msg in [((), "--out"), (("--out", tmp_path), "--without"),
                       (("--out", tmp_path, "--without", "x", "--data", tmp_path), "--data and --test go together"),
-                      (("--out", tmp_path, "--without", "x", "--scale", "huge"), "--scale: unknown 'huge'")]:
+                      (("--out", tmp_path, "--without", "x", "--scale", "huge"), "--scale: unknown 'huge'"),
+                      (("--out", tmp_path, "--without", "x", "--parallel", "-1"), "--parallel: -1 recipes")]:
         p = arborseg("train", "recipe-loso", *args)
         assert p.returncode == 2, (args, p.stderr)
         assert len(p.stderr.strip().splitlines()) == 1 and msg in p.stderr, p.stderr

@@ -62,6 +62,9 @@ def register_train(sub) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="recipe: DataLoader processes per step (schedule.num_workers; default 0, recipe-loso 4; "
                         "a GPU needs several)")
+    p.add_argument("--parallel", type=int, default=0, metavar="N",
+                   help="recipe-loso: recipes trained at once, the rest queued (default: as many as the cores "
+                        "hold at --threads each; all of them with --threads 0)")
     p.add_argument("--test", metavar="DIR", help="recipe-loso: the test split (with --data; neither: both are "
                                                  "generated into --out)")
     p.add_argument("--data", help="experiment dataset (a recording or folder of recordings); 'toy' makes a tiny "
@@ -158,7 +161,7 @@ def _recipe(args) -> int:
 def _recipe_loso(args) -> int:
     if args.experiment:
         return _fail(f"train recipe-loso: unexpected argument {args.experiment!r} (the options are --out, "
-                     f"--without, --data, --test, --scale, --threads, --workers, --cache)")
+                     f"--without, --data, --test, --scale, --threads, --workers, --parallel, --cache)")
     if not args.out:
         return _fail("train recipe-loso: --out (the job's folder: data, runs, bundles, reports) is needed")
     from .recipe_loso import JobError, run_job
@@ -167,7 +170,7 @@ def _recipe_loso(args) -> int:
     try:
         body = run_job(args.out, left_out, args.data, args.test, args.scale or "shipped", args.threads,
                        4 if args.workers is None else args.workers, cache=args.cache,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, parallel=args.parallel)
     except ValueError as exc:
         return _fail(str(exc))
     except JobError as exc:

@@ -3,8 +3,8 @@
 
 1. the data, unless given: sim-v2 at 256x212, instances 00-03 and 05 (training, validation) and
    04 (test) of every species, as docs/results.md generates it;
-2. `arborseg train recipe` on all species and without each named species, the runs side by side
-   (one process each; on a GPU they share it);
+2. `arborseg train recipe` on all species and without each named species, one process each, as many
+   side by side as the cores hold at --threads each (on a GPU they share it), the rest queued;
 3. each run's final model exported as the shipped bundle is (static INT8);
 4. each bundle scored on the test split through the default graph (`arborseg eval BUNDLE --json`), with
    clean depth and with Kinect v2 noise (`--noise kinect`);
@@ -82,38 +82,55 @@ def generate_data(out: Path, scale: str, workers: int) -> tuple[Path, Path]:
     return trainval, test
 
 
+def recipes_at_once(threads: int, models: int) -> int:
+    """How many of MODELS recipes train at once by default. With THREADS torch threads each, as many as
+    fill this machine's cores without two sharing one: more would only slice the same cores finer and
+    delay every result alike. With THREADS 0 (each takes every core, as on a GPU, which they share),
+    all of them."""
+    import os
+
+    if threads <= 0:
+        return max(1, models)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores // threads)
+
+
 def run_name(model: str) -> str:
     """The recipe's last run for MODEL (ALL, or the species it leaves out)."""
     return f"recipe-{LAST}" if model == ALL else f"recipe-{LAST}-without-{model}"
 
 
 def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads: int, workers: int,
-              cache: Path, progress: bool) -> dict[str, float]:
-    """The recipe for each of MODELS (ALL or a species to leave out), side by side; the seconds of each
-    one trained now. Each failure is reported as it happens; the others train on (their work is kept). A
-    stop of the job (a signal, Ctrl-C) stops every recipe, so a second job never trains beside a first."""
+              cache: Path, progress: bool, parallel: int = 0) -> dict[str, float]:
+    """The recipe for each of MODELS (ALL or a species to leave out), PARALLEL of them at a time (0: as
+    `recipes_at_once` says), the rest queued in order; the seconds of each one trained now. Each failure is reported
+    as it happens; the others train on (their work is kept). A stop of the job (a signal, Ctrl-C) stops
+    every recipe, so a second job never trains beside a first."""
     import signal
 
     def stop(signum, frame):
         raise KeyboardInterrupt(f"signal {signum}")
 
+    if parallel <= 0:
+        parallel = recipes_at_once(threads, len(models))
+    queued = [m for m in models if not (out / "loso-recipe" / "runs" / run_name(m) / "model.pt").exists()]
     running: dict[str, tuple[subprocess.Popen, Path, float]] = {}
     seconds, failed = {}, []
     previous = signal.signal(signal.SIGTERM, stop)
     try:
-        for m in models:
-            if (out / "loso-recipe" / "runs" / run_name(m) / "model.pt").exists():
-                continue
-            cmd = arborseg_command("train", "recipe", "--data", trainval, "--out", out / "loso-recipe",
-                                   "--scale", scale, "--threads", threads, "--workers", workers, "--cache", cache,
-                                   "--no-progress", *(() if m == ALL else ("--without", m)))
-            log = out / "logs" / f"recipe-{m}.log"
-            log.parent.mkdir(parents=True, exist_ok=True)
-            with log.open("ab") as f:
-                running[m] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT), log, time.monotonic())
-            if progress:
-                print(f"recipe-loso: training {m} (log {log})", flush=True)
-        while running:
+        while queued or running:
+            while queued and len(running) < parallel:
+                m = queued.pop(0)
+                cmd = arborseg_command("train", "recipe", "--data", trainval, "--out", out / "loso-recipe",
+                                       "--scale", scale, "--threads", threads, "--workers", workers,
+                                       "--cache", cache, "--no-progress", *(() if m == ALL else ("--without", m)))
+                log = out / "logs" / f"recipe-{m}.log"
+                log.parent.mkdir(parents=True, exist_ok=True)
+                with log.open("ab") as f:
+                    running[m] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT), log, time.monotonic())
+                if progress:
+                    print(f"recipe-loso: training {m} (log {log}){f'; {len(queued)} queued' if queued else ''}",
+                          flush=True)
             time.sleep(1)
             for m, (proc, log, t0) in list(running.items()):
                 if proc.poll() is None:
@@ -204,7 +221,7 @@ def summarise_noises(reports: dict[str, dict[str, dict]], left_out: list[str]) -
 
 def run_job(out: str | Path, left_out: list[str], data: str | None = None, test: str | None = None,
             scale: str = "shipped", threads: int = 0, workers: int = 4, gen_workers: int = 0,
-            cache: str = "", progress: bool = True) -> dict:
+            cache: str = "", progress: bool = True, parallel: int = 0) -> dict:
     import os
 
     from edge.atomic import atomic_write
@@ -213,6 +230,8 @@ def run_job(out: str | Path, left_out: list[str], data: str | None = None, test:
 
     if scale not in SCALES:
         raise ValueError(f"--scale: unknown {scale!r} for recipe-loso; choose one of {', '.join(SCALES)}")
+    if parallel < 0:
+        raise ValueError(f"--parallel: {parallel} recipes at once; give 1 or more (0: as many as the cores hold)")
     left_out = list(dict.fromkeys(left_out))  # one run per species, never two on one run folder
     if not left_out:
         raise ValueError("--without: name the species to leave out (comma-separated)")
@@ -234,7 +253,7 @@ def run_job(out: str | Path, left_out: list[str], data: str | None = None, test:
         raise ValueError(f"--without: {', '.join(unknown)} not among the species of {trainval} ({', '.join(species)})")
     models = [ALL, *left_out]
     seconds = train_all(trainval, out, models, scale, threads, workers, Path(cache) if cache else out / "hha-cache",
-                        progress)
+                        progress, parallel)
     reports = export_and_score(test_dir, out, models, scale)
     body = summarise_noises(reports, left_out) | {"scale": scale, "training_seconds": seconds,
                                                   "seconds": round(time.monotonic() - t0, 1),
