@@ -165,6 +165,11 @@ def test_job_trains_exports_scores_and_resumes_as_done(toy, tmp_path):
     again = json.loads(arborseg(*args, timeout=300, check=True).stdout.strip().splitlines()[-1])
     assert again["training_seconds"] == {} and again["species"] == body["species"]
     assert {f: f.stat().st_mtime_ns for f in before} == before
+    # where the job stands: both recipes done, both bundles made and scored
+    st = arborseg("train", "recipe-loso", "--out", out, "--data", data, "--scale", "smoke", "--status",
+                  timeout=120, check=True).stdout
+    assert st.count(" done ") == 12 and "without species0:" in st and "all species:" in st, st
+    assert st.rstrip().endswith("bundles exported: all, species0; scored: all, species0; loso.json: written"), st
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -73,6 +74,41 @@ def test_recipe_chains_its_steps_without_a_species_and_resumes_as_done(toy3, tmp
     p = arborseg(*args, timeout=300, check=True)
     assert {s: (r / "model.pt").stat().st_mtime_ns for s, r in runs.items()} == stamps  # nothing retrained
     assert "[1/6]" not in p.stdout
+    _check_status(toy3, out, runs)
+
+
+def _check_status(data, out, runs):
+    """`--status` on the finished recipe, then on a copy whose last step is gone, with another recipe's
+    last step beside it to time the rest by."""
+    import shutil
+
+    from training.recipe import recipe_status
+
+    status = recipe_status(str(data), out, "species0", "smoke")
+    assert [r["state"] for r in status["steps"]] == ["done"] * 6 and status["frames_left"] == 0
+    for r in status["steps"]:  # the frames a step has in all are the frames its epochs trained
+        epochs = json.loads((Path(r["run"]) / "metrics.json").read_text())["epochs"]
+        trained = [e for e in epochs if r["step"] != "fine" or e["phase"] == "fused"]
+        assert r["frames"] == sum(e["samples"] for e in trained) > 0, r
+    p = arborseg("train", "recipe", "--data", data, "--out", out, "--scale", "smoke", "--without", "species0",
+                 "--status", timeout=120, check=True)
+    assert p.stdout.count(" done ") == 6 and p.stdout.rstrip().endswith("done"), p.stdout
+    part = out.parent / "part"
+    shutil.copytree(out, part)
+    shutil.rmtree(part / "runs" / runs["long"].name)
+    shutil.copytree(runs["long"], part / "runs" / "recipe-long")  # the same step of the recipe on all species
+    status = recipe_status(str(data), part, "species0", "smoke")
+    long = status["steps"][-1]
+    assert (long["state"], long["frames_done"], status["untimed"]) == ("waiting", 0, [])
+    assert status["frames_left"] == long["frames"]
+    rate = json.loads((runs["long"] / "metrics.json").read_text())["epochs"][-1]["throughput"]["frames_per_s"]
+    assert status["seconds_left"] == pytest.approx(long["frames"] / rate)
+    shutil.rmtree(part / "runs" / "recipe-long")
+    status = recipe_status(str(data), part, "species0", "smoke")
+    assert status["untimed"] == ["long full"] and status["seconds_left"] == 0
+    p = arborseg("train", "recipe", "--data", data, "--out", part, "--scale", "smoke", "--without", "species0",
+                 "--status", timeout=120, check=True)
+    assert f"{long['frames']:,} frames left: not yet timed here: long full" in p.stdout, p.stdout
 
 
 def test_recipe_errors_are_one_line(toy3, tmp_path):

@@ -62,6 +62,9 @@ def register_train(sub) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="recipe: DataLoader processes per step (schedule.num_workers; default 0, recipe-loso 4; "
                         "a GPU needs several)")
+    p.add_argument("--status", action="store_true",
+                   help="recipe, recipe-loso: say where the runs stand (each step's frames done and its rate) and "
+                        "the time left at the rates measured; trains nothing")
     p.add_argument("--parallel", type=int, default=0, metavar="N",
                    help="recipe-loso: recipes trained at once, the rest queued (default: as many as the cores "
                         "hold at --threads each; all of them with --threads 0)")
@@ -147,6 +150,15 @@ def _recipe(args) -> int:
                      "species) and --out (the runs' folder) are needed")
     if not Path(args.data).is_dir():
         return _fail(f"--data: {args.data} is not a folder")
+    if args.status:
+        from .recipe import format_status, recipe_status
+
+        try:
+            status = recipe_status(args.data, args.out, args.without, args.scale or "shipped")
+        except ValueError as exc:
+            return _fail(str(exc))
+        print(format_status(f"recipe in {args.out}" + (f" without {args.without}" if args.without else ""), status))
+        return 0
     from .recipe import run_recipe
 
     try:
@@ -164,9 +176,15 @@ def _recipe_loso(args) -> int:
                      f"--without, --data, --test, --scale, --threads, --workers, --parallel, --cache)")
     if not args.out:
         return _fail("train recipe-loso: --out (the job's folder: data, runs, bundles, reports) is needed")
-    from .recipe_loso import JobError, run_job
+    from .recipe_loso import JobError, job_status, run_job
 
     left_out = [s.strip() for s in (args.without or "").split(",") if s.strip()]
+    if args.status:
+        try:
+            print(job_status(args.out, left_out, args.data, args.scale or "shipped"))
+        except ValueError as exc:
+            return _fail(str(exc))
+        return 0
     try:
         body = run_job(args.out, left_out, args.data, args.test, args.scale or "shipped", args.threads,
                        4 if args.workers is None else args.workers, cache=args.cache,

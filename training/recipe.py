@@ -124,3 +124,101 @@ def run_recipe(data: str, out: str | Path, without: str | None = None, scale: st
         final = metrics.get("final") or {}
         done[step] = {"run_dir": str(run_dir), "validation_total": final.get("total_accuracy_tree")}
     return {"steps": done, "without": without, "seconds": round(time.monotonic() - t0, 1)}
+
+
+def _phase_rates(run_dir: Path) -> dict[str, float]:
+    """Training frames/s of each phase's last finished epoch in RUN_DIR (none: {})."""
+    import json
+
+    try:
+        epochs = json.loads((run_dir / "metrics.json").read_text())["epochs"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    return {e["phase"]: e["throughput"]["frames_per_s"] for e in epochs if e["throughput"].get("frames_per_s")}
+
+
+def recipe_status(data: str, out: str | Path, without: str | None = None, scale: str = "shipped") -> dict:
+    """Where a recipe stands, read from its run folders (nothing is trained): for each step its state
+    (done, training, waiting), the training frames it has done and has in all, and its current phase's
+    rate; and the frames left with the hours they take at the rates measured. A phase this recipe has
+    not reached takes the rate the same step's phase had in another recipe of the same folder (the
+    runs of `recipe-loso` side by side); where none has, its frames are counted as not yet timed."""
+    import json
+
+    import torch
+
+    from .config import from_dict
+    from .data import index_frames, split
+    from .train import phases_of
+
+    out = Path(out)
+    refs, _ = index_frames(data)
+    species = sorted({r.species for r in refs})
+    rows, seconds, untimed = [], 0.0, []
+    for step, d in step_configs(data, out, species, without, scale):
+        # the file a step starts from exists only once the step before is done; its size does not hang on it
+        d.get("model", {}).pop("init_from", None)
+        d.get("schedule", {}).pop("distill_from", None)
+        cfg = from_dict(d, f"recipe step {step}")
+        run_dir = Path(cfg.run.out) / cfg.run.name
+        n_train = len(split(refs, cfg.split)[0])
+        bs, limit = cfg.schedule.batch_size, cfg.schedule.max_steps_per_epoch
+        per_epoch = min(n_train, limit * bs) if limit else n_train
+        phases = phases_of(cfg)
+        if step == "fine":  # the recipe carries step 1's branch phases over as they are
+            phases = [(p, e) for p, e in phases if p == "fused"]
+        finished = json.loads((run_dir / "metrics.json").read_text())["epochs"] \
+            if (run_dir / "metrics.json").exists() else []
+        own = _phase_rates(run_dir)
+        siblings = [_phase_rates(r) for r in sorted(run_dir.parent.glob(f"recipe-{step}*"))
+                    if r != run_dir and (r.name == f"recipe-{step}" or r.name.startswith(f"recipe-{step}-without-"))]
+        done_model = (run_dir / "model.pt").exists()
+        total = sum(e for _, e in phases) * per_epoch
+        done_frames, where, rate = 0, "", None
+        for phase, epochs in phases:
+            mine = [e for e in finished if e["phase"] == phase]
+            phase_done = sum(int(e["samples"]) for e in mine[:epochs])
+            phase_rate = own.get(phase)
+            last = run_dir / "checkpoints" / f"{phase}-last.pt"
+            if not done_model and len(mine) < epochs and last.exists():
+                pos = torch.load(last, map_location="cpu", weights_only=True)["position"]
+                if int(pos["epoch"]) == len(mine):  # a checkpoint inside the epoch after the finished ones
+                    phase_done += int(pos["samples"])
+                    busy = pos["data_s"] + pos["compute_s"]
+                    phase_rate = phase_rate or (pos["samples"] / busy if busy > 0 and pos["samples"] else None)
+            phase_rate = phase_rate or next((r[phase] for r in siblings if r.get(phase)), None)
+            left = 0 if done_model else epochs * per_epoch - phase_done
+            done_frames += phase_done
+            if left and not where:
+                where, rate = f"phase {phase}, epoch {min(len(mine) + 1, epochs)} of {epochs}", phase_rate
+            if left and phase_rate:
+                seconds += left / phase_rate
+            elif left:
+                untimed.append(f"{step} {phase}")
+        state = "done" if done_model else "training" if done_frames else "waiting"
+        rows.append({"step": step, "run": str(run_dir), "state": state, "where": where,
+                     "frames_done": total if done_model else done_frames, "frames": total, "frames_per_s": rate})
+    left = sum(r["frames"] - r["frames_done"] for r in rows)
+    return {"without": without, "steps": rows, "frames_left": left, "seconds_left": seconds, "untimed": untimed}
+
+
+def format_status(name: str, status: dict) -> str:
+    """STATUS (recipe_status) as lines for a person: one per step, then the time left."""
+    lines = [f"{name}:"]
+    for i, r in enumerate(status["steps"], 1):
+        where = ""
+        if r["state"] == "training" and r["where"]:
+            rate = "" if r["frames_per_s"] is None else f", {r['frames_per_s']:.1f} frames/s"
+            where = f" ({r['where']}{rate})"
+        lines.append(f"  [{i}/{len(status['steps'])}] {r['step']:8s} {r['state']:8s} {r['frames_done']:>7,} of "
+                     f"{r['frames']:>7,} frames{where}")
+    if not status["frames_left"]:
+        lines.append("  done")
+    elif status["untimed"]:
+        timed = f"at least {status['seconds_left'] / 3600:.1f} h; " if status["seconds_left"] >= 180 else ""
+        lines.append(f"  {status['frames_left']:,} frames left: {timed}not yet timed here: "
+                     f"{', '.join(status['untimed'])}")
+    else:
+        lines.append(f"  {status['frames_left']:,} frames left: about {status['seconds_left'] / 3600:.1f} h at the "
+                     f"rates measured")
+    return "\n".join(lines)

@@ -260,3 +260,29 @@ def run_job(out: str | Path, left_out: list[str], data: str | None = None, test:
                                                   "data": str(trainval), "test": str(test_dir)}
     atomic_write(out / "loso.json", json.dumps(body, indent=1))
     return body
+
+
+def job_status(out: str | Path, left_out: list[str], data: str | None = None, scale: str = "shipped") -> str:
+    """Where the job in OUT stands, as lines for a person (`recipe-loso --status`): each recipe's steps
+    and time left, then the bundles and reports made. LEFT_OUT: the job's species (none: those its run
+    folders name)."""
+    from .recipe import STEPS, format_status, recipe_status
+
+    out = Path(out)
+    runs = out / "loso-recipe" / "runs"
+    trainval = Path(data) if data else out / "data" / "sim-v2-trainval"
+    if not trainval.is_dir():
+        raise ValueError(f"--status: {trainval} is not a folder (the job's training data: "
+                         f"{'--data' if data else 'not generated yet'})")
+    if not left_out:
+        prefix = f"recipe-{STEPS[0]}-without-"
+        left_out = sorted(p.name[len(prefix):] for p in runs.glob(prefix + "*") if p.is_dir())
+    lines = []
+    for m in [ALL, *dict.fromkeys(left_out)]:
+        status = recipe_status(str(trainval), out / "loso-recipe", None if m == ALL else m, scale)
+        lines.append(format_status("all species" if m == ALL else f"without {m}", status))
+    made = [m for m in [ALL, *left_out] if (out / "bundles" / m / "model.onnx").exists()]
+    scored = [m for m in [ALL, *left_out] if (out / "reports" / f"test-{m}.json").exists()]
+    lines.append(f"bundles exported: {', '.join(made) or 'none'}; scored: {', '.join(scored) or 'none'}; "
+                 f"loso.json: {'written' if (out / 'loso.json').exists() else 'not yet'}")
+    return "\n".join(lines)
