@@ -101,7 +101,9 @@ def test_bad_arguments_are_one_line_errors(tmp_path):
     for args, msg in [((), "--out"), (("--out", tmp_path), "--without"),
                       (("--out", tmp_path, "--without", "x", "--data", tmp_path), "--data and --test go together"),
                       (("--out", tmp_path, "--without", "x", "--scale", "huge"), "--scale: unknown 'huge'"),
-                      (("--out", tmp_path, "--without", "x", "--parallel", "-1"), "--parallel: -1 recipes")]:
+                      (("--out", tmp_path, "--without", "x", "--parallel", "-1"), "--parallel: -1 recipes"),
+                      (("--out", tmp_path, "--status"), "sim-v2-trainval is not a folder (the job's training data: "
+                                                        "not generated yet)")]:
         p = arborseg("train", "recipe-loso", *args)
         assert p.returncode == 2, (args, p.stderr)
         assert len(p.stderr.strip().splitlines()) == 1 and msg in p.stderr, p.stderr
