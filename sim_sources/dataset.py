@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.atomic import atomic_write
 from edge.depth.kinect_noise import KinectNoiseConfig
 from edge.frame import Frame, Intrinsics
 from edge.progress import Progress
@@ -296,9 +297,7 @@ def write_manifest(out: Path, jobs: list[TreeJob], args: dict) -> None:
     """OUT/dataset.json: what the directory holds and the command's settings (rewritten identically)."""
     out.mkdir(parents=True, exist_ok=True)
     doc = {"format": "arborseg-sim-dataset", "version": 1, "settings": args, "trees": [_tree_entry(j) for j in jobs]}
-    tmp = out / ".dataset.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    os.replace(tmp, out / "dataset.json")
+    atomic_write(out / "dataset.json", json.dumps(doc, indent=2) + "\n")
 
 
 def _tree_entry(j: TreeJob) -> dict:

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+
+from edge.atomic import atomic_write
 
 from .augment import AugmentConfig
 from .data import FrameRef, SampleConfig, encode_depth, finish, prepare
@@ -115,7 +116,7 @@ class DepthCache:
             try:
                 d.mkdir(parents=True, exist_ok=True)
                 if not (d / "key.json").exists():
-                    _atomic_write(d / "key.json", json.dumps(key, indent=1).encode())
+                    atomic_write(d / "key.json", json.dumps(key, indent=1), unique=True)
             except OSError as exc:
                 raise ValueError(f"data.cache: cannot keep the cache in {self.root}: {exc.strerror or exc} ({d})") from None
             self.dirs[rec] = d
@@ -140,7 +141,7 @@ class DepthCache:
 
         buf = io.BytesIO()
         np.save(buf, np.ascontiguousarray(enc), allow_pickle=False)
-        _atomic_write(self.path(ref), buf.getvalue())
+        atomic_write(self.path(ref), buf.getvalue(), unique=True)
 
     def rgb_labels(self, ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
         """The frame's RGB and ground-truth labels, without decoding its depth (or anything else)."""
@@ -149,9 +150,3 @@ class DepthCache:
         reader = self.readers[ref.recording]
         e = reader.entries[ref.index]
         return read_png(reader.path / e["rgb"], "rgb"), read_png(reader.path / e["labels"], "label8")
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
