@@ -140,7 +140,7 @@ def _phase_rates(run_dir: Path) -> dict[str, float]:
 def recipe_status(data: str, out: str | Path, without: str | None = None, scale: str = "shipped") -> dict:
     """Where a recipe stands, read from its run folders (nothing is trained): for each step its state
     (done, training, waiting), the training frames it has done and has in all, and its current phase's
-    rate; and the frames left with the hours they take at the rates measured. A phase this recipe has
+    rate; and the frames left with the seconds they take at the rates measured. A phase this recipe has
     not reached takes the rate the same step's phase had in another recipe of the same folder (the
     runs of `recipe-loso` side by side); where none has, its frames are counted as not yet timed."""
     import json

@@ -103,9 +103,9 @@ def run_name(model: str) -> str:
 def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads: int, workers: int,
               cache: Path, progress: bool, parallel: int = 0) -> dict[str, float]:
     """The recipe for each of MODELS (ALL or a species to leave out), PARALLEL of them at a time (0: as
-    `recipes_at_once` says), the rest queued in order; the seconds of each one trained now. Each failure is reported
-    as it happens; the others train on (their work is kept). A stop of the job (a signal, Ctrl-C) stops
-    every recipe, so a second job never trains beside a first."""
+    `recipes_at_once` says), the rest queued in order; the seconds of each one trained now. Each failure
+    is reported as it happens; the others train on (their work is kept). A stop of the job (a signal,
+    Ctrl-C) stops every recipe, so a second job never trains beside a first."""
     import signal
 
     def stop(signum, frame):
