@@ -109,6 +109,24 @@ def _check_status(data, out, runs):
     p = arborseg("train", "recipe", "--data", data, "--out", part, "--scale", "smoke", "--without", "species0",
                  "--status", timeout=120, check=True)
     assert f"{long['frames']:,} frames left: not yet timed here: long full" in p.stdout, p.stdout
+    # a recipe stopped at an epoch's end: its last checkpoint holds no position, metrics.json has the epochs
+    import copy
+
+    from training import recipe
+
+    shutil.rmtree(part)
+    shutil.copytree(out, part)
+    (part / "runs" / runs["stride4"].name / "model.pt").unlink()
+    longer = copy.deepcopy(recipe.SCALES)
+    longer["smoke"]["schedule"].update(epochs_rgb=2, epochs_depth=2, epochs_fused=2)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(recipe, "SCALES", longer)
+        status = recipe_status(str(data), part, "species0", "smoke")
+    step1 = status["steps"][0]
+    epochs = json.loads((runs["stride4"] / "metrics.json").read_text())["epochs"]
+    assert "position" not in torch.load(runs["stride4"] / "checkpoints" / "rgb-last.pt", weights_only=True)
+    assert (step1["state"], step1["where"]) == ("training", "phase rgb, epoch 2 of 2")
+    assert step1["frames_done"] == sum(e["samples"] for e in epochs) and step1["frames"] == 2 * step1["frames_done"]
 
 
 def test_recipe_errors_are_one_line(toy3, tmp_path):

@@ -181,8 +181,9 @@ def recipe_status(data: str, out: str | Path, without: str | None = None, scale:
             phase_rate = own.get(phase)
             last = run_dir / "checkpoints" / f"{phase}-last.pt"
             if not done_model and len(mine) < epochs and last.exists():
-                pos = torch.load(last, map_location="cpu", weights_only=True)["position"]
-                if int(pos["epoch"]) == len(mine):  # a checkpoint inside the epoch after the finished ones
+                # an epoch's end writes no position (metrics.json holds that epoch); a stop inside one does
+                pos = torch.load(last, map_location="cpu", weights_only=True).get("position")
+                if pos and int(pos["epoch"]) == len(mine):  # inside the epoch after the finished ones
                     phase_done += int(pos["samples"])
                     busy = pos["data_s"] + pos["compute_s"]
                     phase_rate = phase_rate or (pos["samples"] / busy if busy > 0 and pos["samples"] else None)
