@@ -140,7 +140,7 @@ def _phase_rates(run_dir: Path) -> dict[str, float]:
 def recipe_status(data: str, out: str | Path, without: str | None = None, scale: str = "shipped") -> dict:
     """Where a recipe stands, read from its run folders (nothing is trained): for each step its state
     (done, training, waiting), the training frames it has done and has in all, and its current phase's
-    rate; and the frames left with the seconds they take at the rates measured. A phase this recipe has
+    rate (of the epoch under way where a checkpoint inside it says, else of its last epoch); and the frames left with the seconds they take at the rates measured. A phase this recipe has
     not reached takes the rate the same step's phase had in another recipe of the same folder (the
     runs of `recipe-loso` side by side); where none has, its frames are counted as not yet timed."""
     import json
@@ -186,7 +186,8 @@ def recipe_status(data: str, out: str | Path, without: str | None = None, scale:
                 if pos and int(pos["epoch"]) == len(mine):  # inside the epoch after the finished ones
                     phase_done += int(pos["samples"])
                     busy = pos["data_s"] + pos["compute_s"]
-                    phase_rate = phase_rate or (pos["samples"] / busy if busy > 0 and pos["samples"] else None)
+                    # the epoch under way is the rate of now; a finished one may have shared the machine
+                    phase_rate = (pos["samples"] / busy if busy > 0 and pos["samples"] else None) or phase_rate
             phase_rate = phase_rate or next((r[phase] for r in siblings if r.get(phase)), None)
             left = 0 if done_model else epochs * per_epoch - phase_done
             done_frames += phase_done
