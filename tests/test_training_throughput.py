@@ -156,6 +156,37 @@ def test_checkpoints_by_the_clock_and_throughput_in_metrics(toy, tmp_path, monke
         cfg_dict(toy, tmp_path, "x", run={"checkpoint_minutes": -1})
 
 
+def test_a_batch_the_process_was_paused_in_is_left_out_of_the_rate(toy, tmp_path, monkeypatch):
+    import subprocess
+    import time
+
+    real_step, calls = train_mod.train_step, []
+
+    def step_with_a_pause(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:  # epoch 1's second batch: paused for real (SIGSTOP), continued by another process
+            subprocess.Popen(["sh", "-c", f"sleep {PAUSE_S}; kill -CONT {os.getpid()}"])
+            os.kill(os.getpid(), signal.SIGSTOP)
+        return real_step(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "train_step", step_with_a_pause)
+    before = signal.getsignal(signal.SIGCONT)
+    t0 = time.monotonic()
+    rd = Path(Trainer(cfg_dict(toy, tmp_path, "paused"), progress=False).run()["run_dir"])
+    assert time.monotonic() - t0 >= PAUSE_S
+    assert signal.getsignal(signal.SIGCONT) is before
+    first, second = json.loads((rd / "metrics.json").read_text())["epochs"]
+    tp = first["throughput"]
+    assert first["samples"] == 6 and tp["paused_batches"] == 1 and tp["paused_s"] >= PAUSE_S
+    busy = tp["data_s"] + tp["compute_s"]
+    assert busy < first["seconds"] - PAUSE_S  # the pause is in the epoch's wall time, not its busy time
+    assert tp["frames_per_s"] == pytest.approx(4 / busy, rel=1e-2)  # the other two batches of 2 frames
+    assert second["throughput"]["paused_batches"] == 0 and second["throughput"]["paused_s"] == 0
+
+
+PAUSE_S = 0.6
+
+
 def test_loader_keeps_the_shuffled_order_and_skips_whole_batches(toy, tmp_path):
     from torch.utils.data import DataLoader
 

@@ -149,7 +149,7 @@ def recipe_status(data: str, out: str | Path, without: str | None = None, scale:
 
     from .config import from_dict
     from .data import index_frames, split
-    from .train import phases_of
+    from .train import phases_of, throughput
 
     out = Path(out)
     refs, _ = index_frames(data)
@@ -185,9 +185,8 @@ def recipe_status(data: str, out: str | Path, without: str | None = None, scale:
                 pos = torch.load(last, map_location="cpu", weights_only=True).get("position")
                 if pos and int(pos["epoch"]) == len(mine):  # inside the epoch after the finished ones
                     phase_done += int(pos["samples"])
-                    busy = pos["data_s"] + pos["compute_s"]
                     # the epoch under way is the rate of now; a finished one may have shared the machine
-                    phase_rate = (pos["samples"] / busy if busy > 0 and pos["samples"] else None) or phase_rate
+                    phase_rate = throughput(pos)["frames_per_s"] or phase_rate
             phase_rate = phase_rate or next((r[phase] for r in siblings if r.get(phase)), None)
             left = 0 if done_model else epochs * per_epoch - phase_done
             done_frames += phase_done

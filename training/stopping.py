@@ -61,3 +61,27 @@ class StopSignals:
         for s, handler in self._previous.items():
             signal.signal(s, handler)
         self._previous = {}
+
+
+class PauseCounter:
+    """Counts SIGCONT: the process was paused (SIGSTOP, Ctrl-Z's SIGTSTP) and has been continued. The
+    kernel continues the process whatever the handler; counting it lets the epoch's clock leave the
+    batch the pause fell in out of the training rate, where the hours paused would otherwise count as
+    computing. Main thread only, as every signal handler."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._previous = None
+
+    def install(self, enabled: bool = True) -> "PauseCounter":
+        if enabled and threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGCONT, self._continued)
+        return self
+
+    def _continued(self, signum, frame) -> None:
+        self.count += 1
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGCONT, self._previous)
+            self._previous = None

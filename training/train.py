@@ -23,7 +23,9 @@ or at the next batch of the epoch it stopped in. Every random draw is seeded fro
 a resumed run ends with the same weights as an uninterrupted one.
 
 Throughput: each epoch's record in metrics.json has frames/s and the split of its time into
-waiting for data and computing (forward, backward, step), summed over the sessions it took.
+waiting for data and computing (forward, backward, step), summed over the sessions it took. A batch
+during which the process was paused (SIGSTOP, Ctrl-Z) and continued is left out of the rate, its
+time counted apart as paused_s.
 
 DDP: started by torchrun (WORLD_SIZE > 1), gloo on CPU and nccl on CUDA. Each rank sees its
 share of every epoch (DistributedSampler); rank 0 validates and writes.
@@ -53,7 +55,7 @@ from .dataset import DepthCache, SegDataset
 from .depth_encoding import depth_encoder, depth_noise, encoder_ranges
 from .metrics import Evaluator
 from .models.efficientnet_lite import stem_from_pooled
-from .stopping import StopSignals, TrainingStopped
+from .stopping import PauseCounter, StopSignals, TrainingStopped
 from .weights import PixelCounter, median_frequency_weights
 
 log = logging.getLogger("arborseg.train")
@@ -206,6 +208,7 @@ class Trainer:
         self.history: list[dict] = []
         self.ddp_checksums: dict[str, list[float]] = {}
         self.stop = StopSignals()
+        self.pauses = PauseCounter()
 
     # -- files -------------------------------------------------------------------------
     def prepare_run_dir(self) -> None:
@@ -292,6 +295,7 @@ class Trainer:
         done: dict = {}
         model = None
         self.stop.install(enabled=self.dist.world == 1)
+        self.pauses.install()
         try:
             for phase, epochs in phases_of(self.cfg):
                 model = self.start_model(phase, done)
@@ -309,6 +313,7 @@ class Trainer:
                                                               if self.ddp_checksums else {})})
         finally:
             self.stop.restore()
+            self.pauses.restore()
         if self.stop.signum is not None:
             # asked to stop during the last batch: the run is whole now, and the stop goes on to the caller
             signal.raise_signal(self.stop.signum)
@@ -374,7 +379,7 @@ class Trainer:
         n = min(len(dl), max(0, limit - pos["steps"])) if limit else len(dl)
         bar = Progress(n, label=f"{phase} {epoch + 1}/{epochs}", unit="batches", enabled=self.progress,
                        min_interval_s=1.0, leave=False)
-        clock = EpochClock(pos)
+        clock = EpochClock(pos, lambda: self.pauses.count)
         for batch in dl:
             if limit and pos["steps"] >= limit:
                 break
@@ -386,7 +391,7 @@ class Trainer:
                            samples=pos["samples"] + samples)
                 bar.set_postfix(loss=f"{pos['loss_sum'] / pos['steps']:.3f}")
                 bar.update(1)
-            clock.step_done()
+            clock.step_done(samples)
             written = self.checkpoint_if_due(net if model is None else model, opt, phase, pos, clock, full, limit)
             if self.stop.signum is not None and not epoch_done(pos, full, limit):
                 if not written:
@@ -542,8 +547,8 @@ def epoch_start(epoch: int, resume: dict | None, batch_size: int, world: int) ->
     (which must have been made with the same batch size and process count)."""
     if resume is None:
         return {"epoch": epoch, "batches": 0, "steps": 0, "loss_sum": 0.0, "samples": 0, "seconds": 0.0,
-                "data_s": 0.0, "compute_s": 0.0, "checkpoint_s": 0.0, "sessions": 1, "batch_size": batch_size,
-                "world": world}
+                "data_s": 0.0, "compute_s": 0.0, "checkpoint_s": 0.0, "paused_batches": 0, "paused_samples": 0,
+                "paused_s": 0.0, "sessions": 1, "batch_size": batch_size, "world": world}
     if (resume["batch_size"], resume["world"]) != (batch_size, world):
         raise ValueError(f"resume: the checkpoint stopped inside epoch {epoch} with schedule.batch_size "
                          f"{resume['batch_size']} on {resume['world']} process(es), this run has {batch_size} on "
@@ -693,22 +698,35 @@ class SkipSampler:
 class EpochClock:
     """The seconds of an epoch's loop, split into waiting for a batch (loading, decoding,
     encoding, augmenting), computing (forward, backward, step) and writing checkpoints;
-    continued from a resumed position's totals."""
+    continued from a resumed position's totals. ``pauses`` reads how often the process has been
+    continued after a pause: a batch it changed in is paused time, it and its samples out of the rate."""
 
-    def __init__(self, pos: dict) -> None:
+    def __init__(self, pos: dict, pauses=lambda: 0) -> None:
         self.data_s, self.compute_s, self.checkpoint_s = pos["data_s"], pos["compute_s"], pos["checkpoint_s"]
+        # positions checkpointed before pauses were counted have none
+        self.paused_batches, self.paused_samples = pos.get("paused_batches", 0), pos.get("paused_samples", 0)
+        self.paused_s = pos.get("paused_s", 0.0)
         self.seconds = pos["seconds"]
         self.start = self.mark = self.saved = time.monotonic()
+        self._pauses, self._pauses_seen, self._batch_data_s = pauses, pauses(), 0.0
 
     def batch_ready(self) -> None:
         now = time.monotonic()
-        self.data_s += now - self.mark
+        self._batch_data_s = now - self.mark
         self.mark = now
 
-    def step_done(self) -> None:
+    def step_done(self, samples: int) -> None:
         now = time.monotonic()
-        self.compute_s += now - self.mark
-        self.mark = now
+        compute_s, self.mark = now - self.mark, now
+        seen = self._pauses()
+        if seen != self._pauses_seen:
+            self._pauses_seen = seen
+            self.paused_batches += 1
+            self.paused_samples += samples
+            self.paused_s += self._batch_data_s + compute_s
+        else:
+            self.data_s += self._batch_data_s
+            self.compute_s += compute_s
 
     def checkpointed(self) -> None:
         now = time.monotonic()
@@ -720,16 +738,20 @@ class EpochClock:
 
     def store(self, pos: dict) -> None:
         pos.update(data_s=self.data_s, compute_s=self.compute_s, checkpoint_s=self.checkpoint_s,
+                   paused_batches=self.paused_batches, paused_samples=self.paused_samples, paused_s=self.paused_s,
                    seconds=self.seconds + time.monotonic() - self.start)
 
 
 def throughput(pos: dict, world: int = 1) -> dict:
-    """Training frames/s of an epoch (all processes together) and where its time went."""
+    """Training frames/s of an epoch (all processes together) and where its time went; the batches
+    the process was paused in are out of the rate (``paused_s``)."""
     busy = pos["data_s"] + pos["compute_s"]
-    return {"frames_per_s": round(pos["samples"] * world / busy, 3) if busy > 0 else None,
+    timed = pos["samples"] - pos.get("paused_samples", 0)
+    return {"frames_per_s": round(timed * world / busy, 3) if busy > 0 and timed > 0 else None,
             "data_s": round(pos["data_s"], 3), "compute_s": round(pos["compute_s"], 3),
             "data_share": round(pos["data_s"] / busy, 3) if busy > 0 else None,
-            "checkpoint_s": round(pos["checkpoint_s"], 3), "sessions": pos["sessions"]}
+            "checkpoint_s": round(pos["checkpoint_s"], 3), "paused_batches": pos.get("paused_batches", 0),
+            "paused_s": round(pos.get("paused_s", 0.0), 3), "sessions": pos["sessions"]}
 
 
 def rng_state() -> dict:
