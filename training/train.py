@@ -699,11 +699,12 @@ class EpochClock:
     """The seconds of an epoch's loop, split into waiting for a batch (loading, decoding,
     encoding, augmenting), computing (forward, backward, step) and writing checkpoints;
     continued from a resumed position's totals. ``pauses`` reads how often the process has been
-    continued after a pause: a batch it changed in is paused time, it and its samples out of the rate."""
+    continued after a pause: a batch during which that count changed is paused time, and it and its
+    samples stay out of the rate."""
 
     def __init__(self, pos: dict, pauses=lambda: 0) -> None:
         self.data_s, self.compute_s, self.checkpoint_s = pos["data_s"], pos["compute_s"], pos["checkpoint_s"]
-        # positions checkpointed before pauses were counted have none
+        # a checkpoint from a run of an earlier release holds no pause keys
         self.paused_batches, self.paused_samples = pos.get("paused_batches", 0), pos.get("paused_samples", 0)
         self.paused_s = pos.get("paused_s", 0.0)
         self.seconds = pos["seconds"]
