@@ -97,6 +97,28 @@ def test_a_failed_recipe_frees_its_slot_and_the_queue_trains_on(monkeypatch, tmp
     assert (tmp_path / "job" / "logs" / "recipe-elm.log").exists()
 
 
+def test_a_stopped_job_ends_its_recipes_and_says_how_to_go_on(monkeypatch, tmp_path, capsys):
+    import os
+    import signal
+    import threading
+
+    from training.recipe_loso import train_all
+
+    marks = _fake_recipes(monkeypatch, tmp_path)
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM))  # a service manager's stop
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train_all(tmp_path / "data", tmp_path / "job", ["all", "oak", "elm"], "smoke", 1, 0, tmp_path / "cache",
+                      progress=False, parallel=2)
+    finally:
+        timer.cancel()
+    # the two under way were ended before their 1.5 s were over (no end mark); the queued one never started
+    assert {m: len(v.split()) for m, v in ((f.name, f.read_text()) for f in marks.iterdir())} == {"all": 1, "oak": 1}
+    assert capsys.readouterr().err == ("arborseg train recipe-loso: stopped; the recipes under way (all, oak) "
+                                       "checkpointed where they were, and the same command continues the job\n")
+
+
 def test_bad_arguments_are_one_line_errors(tmp_path):
     for args, msg in [((), "--out"), (("--out", tmp_path), "--without"),
                       (("--out", tmp_path, "--without", "x", "--data", tmp_path), "--data and --test go together"),
