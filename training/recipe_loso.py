@@ -117,7 +117,7 @@ def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads:
     running: dict[str, tuple[subprocess.Popen, Path, float]] = {}
     seconds, failed = {}, []
     previous = signal.signal(signal.SIGTERM, stop)
-    stopped_while = []
+    stopped_recipes = []
     try:
         while queued or running:
             while queued and len(running) < parallel:
@@ -144,7 +144,7 @@ def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads:
                     print(f"recipe-loso: {m} {'failed' if proc.returncode else 'trained'} in {seconds[m]:.0f} s",
                           flush=True)
     except KeyboardInterrupt:
-        stopped_while = list(running)
+        stopped_recipes = list(running)
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -152,8 +152,8 @@ def train_all(trainval: Path, out: Path, models: list[str], scale: str, threads:
             proc.terminate()
         for proc, _, _ in running.values():
             proc.wait()
-        if stopped_while:
-            print(f"arborseg train recipe-loso: stopped; the recipes under way ({', '.join(stopped_while)}) "
+        if stopped_recipes:
+            print(f"arborseg train recipe-loso: stopped; the recipes under way ({', '.join(stopped_recipes)}) "
                   f"checkpointed where they were, and the same command continues the job", file=sys.stderr)
     if failed:
         raise JobError("; ".join(m for m, _ in failed), "\n".join(t for _, t in failed))
