@@ -542,19 +542,24 @@ def epoch_loader(ds: SegDataset, cfg: TrainConfig, d: Dist, device: torch.device
                       generator=g, **kw)
 
 
+#: the pause totals of an epoch's position (EpochClock) before any pause
+NO_PAUSES = {"paused_batches": 0, "paused_samples": 0, "paused_s": 0.0}
+
+
 def epoch_start(epoch: int, resume: dict | None, batch_size: int, world: int) -> dict:
     """The position an epoch's loop starts from: its beginning, or a checkpoint's ``resume``
     (which must have been made with the same batch size and process count)."""
     if resume is None:
         return {"epoch": epoch, "batches": 0, "steps": 0, "loss_sum": 0.0, "samples": 0, "seconds": 0.0,
-                "data_s": 0.0, "compute_s": 0.0, "checkpoint_s": 0.0, "paused_batches": 0, "paused_samples": 0,
-                "paused_s": 0.0, "sessions": 1, "batch_size": batch_size, "world": world}
+                "data_s": 0.0, "compute_s": 0.0, "checkpoint_s": 0.0, **NO_PAUSES, "sessions": 1,
+                "batch_size": batch_size, "world": world}
     if (resume["batch_size"], resume["world"]) != (batch_size, world):
         raise ValueError(f"resume: the checkpoint stopped inside epoch {epoch} with schedule.batch_size "
                          f"{resume['batch_size']} on {resume['world']} process(es), this run has {batch_size} on "
                          f"{world}: the rest of the epoch would be other batches. Resume with the same batch size "
                          f"and process count (change them at an epoch's end)")
-    return dict(resume, sessions=int(resume["sessions"]) + 1)
+    # a checkpoint from a run of an earlier release holds no pause keys
+    return {**NO_PAUSES, **resume, "sessions": int(resume["sessions"]) + 1}
 
 
 def train_step(net, opt, batch, weights, device: torch.device, memory: torch.memory_format,
@@ -704,9 +709,8 @@ class EpochClock:
 
     def __init__(self, pos: dict, pauses=lambda: 0) -> None:
         self.data_s, self.compute_s, self.checkpoint_s = pos["data_s"], pos["compute_s"], pos["checkpoint_s"]
-        # a checkpoint from a run of an earlier release holds no pause keys
-        self.paused_batches, self.paused_samples = pos.get("paused_batches", 0), pos.get("paused_samples", 0)
-        self.paused_s = pos.get("paused_s", 0.0)
+        self.paused_batches, self.paused_samples, self.paused_s = (pos["paused_batches"], pos["paused_samples"],
+                                                                   pos["paused_s"])
         self.seconds = pos["seconds"]
         self.start = self.mark = self.saved = time.monotonic()
         self._pauses, self._pauses_seen, self._batch_data_s = pauses, pauses(), 0.0
