@@ -156,6 +156,9 @@ def test_checkpoints_by_the_clock_and_throughput_in_metrics(toy, tmp_path, monke
         cfg_dict(toy, tmp_path, "x", run={"checkpoint_minutes": -1})
 
 
+PAUSE_S = 0.6
+
+
 def test_a_batch_the_process_was_paused_in_is_left_out_of_the_rate(toy, tmp_path, monkeypatch):
     import subprocess
     import time
@@ -182,9 +185,6 @@ def test_a_batch_the_process_was_paused_in_is_left_out_of_the_rate(toy, tmp_path
     assert busy < first["seconds"] - PAUSE_S  # the pause is in the epoch's wall time, not its busy time
     assert tp["frames_per_s"] == pytest.approx(4 / busy, rel=1e-2)  # the other two batches of 2 frames
     assert second["throughput"]["paused_batches"] == 0 and second["throughput"]["paused_s"] == 0
-
-
-PAUSE_S = 0.6
 
 
 def test_loader_keeps_the_shuffled_order_and_skips_whole_batches(toy, tmp_path):
