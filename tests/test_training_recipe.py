@@ -3,6 +3,7 @@ leaving a species out, and a second run that finds everything done."""
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -103,6 +104,20 @@ def _check_status(data, out, runs):
     assert status["frames_left"] == long["frames"]
     rate = json.loads((runs["long"] / "metrics.json").read_text())["epochs"][-1]["throughput"]["frames_per_s"]
     assert status["seconds_left"] == pytest.approx(long["frames"] / rate)
+    # beside it, a sibling run at this recipe's thread count: its rate times the step, not the one at other threads
+    other = part / "runs" / "recipe-long"
+    config = (other / "config.toml").read_text()
+    threads = tomllib.loads(config)["run"]["threads"]
+    (other / "config.toml").write_text(re.sub(r"(?m)^threads = \d+$", f"threads = {threads + 1}", config, count=1))
+    assert tomllib.loads((other / "config.toml").read_text())["run"]["threads"] == threads + 1
+    metrics = json.loads((other / "metrics.json").read_text())
+    for e in metrics["epochs"]:
+        e["throughput"]["frames_per_s"] = rate / 3
+    (other / "metrics.json").write_text(json.dumps(metrics))
+    assert recipe_status(str(data), part, "species0", "smoke")["seconds_left"] == pytest.approx(long["frames"] * 3 / rate)
+    shutil.copytree(runs["long"], part / "runs" / "recipe-long-without-species9")
+    assert recipe_status(str(data), part, "species0", "smoke")["seconds_left"] == pytest.approx(long["frames"] / rate)
+    shutil.rmtree(part / "runs" / "recipe-long-without-species9")
     shutil.rmtree(part / "runs" / "recipe-long")
     status = recipe_status(str(data), part, "species0", "smoke")
     assert status["untimed"] == ["long full"] and status["seconds_left"] == 0

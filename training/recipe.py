@@ -137,12 +137,23 @@ def _phase_rates(run_dir: Path) -> dict[str, float]:
     return {e["phase"]: e["throughput"]["frames_per_s"] for e in epochs if e["throughput"].get("frames_per_s")}
 
 
+def _threads_of(run_dir: Path) -> int | None:
+    """The thread count RUN_DIR's config.toml trains with (none written yet: None)."""
+    import tomllib
+
+    try:
+        return int(tomllib.loads((run_dir / "config.toml").read_text())["run"]["threads"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def recipe_status(data: str, out: str | Path, without: str | None = None, scale: str = "shipped") -> dict:
     """Where a recipe stands, read from its run folders (nothing is trained): for each step its state
     (done, training, waiting), the training frames it has done and has in all, and its current phase's
     rate (of the epoch under way where a checkpoint inside it says, else of its last epoch); and the frames left with the seconds they take at the rates measured. A phase this recipe has
     not reached takes the rate the same step's phase had in another recipe of the same folder (the
-    runs of `recipe-loso` side by side); where none has, its frames are counted as not yet timed."""
+    runs of `recipe-loso` side by side), one trained with this recipe's thread count first; where
+    none has, its frames are counted as not yet timed."""
     import json
 
     import torch
@@ -155,6 +166,7 @@ def recipe_status(data: str, out: str | Path, without: str | None = None, scale:
     refs, _ = index_frames(data)
     species = sorted({r.species for r in refs})
     rows, seconds, untimed = [], 0.0, []
+    threads = None  # this recipe's, as its latest step folder says: a rate at other threads is another rate
     for step, d in step_configs(data, out, species, without, scale):
         # the file a step starts from exists only once the step before is done; its size does not hang on it
         d.get("model", {}).pop("init_from", None)
@@ -170,8 +182,12 @@ def recipe_status(data: str, out: str | Path, without: str | None = None, scale:
         finished = json.loads((run_dir / "metrics.json").read_text())["epochs"] \
             if (run_dir / "metrics.json").exists() else []
         own = _phase_rates(run_dir)
-        siblings = [_phase_rates(r) for r in sorted(run_dir.parent.glob(f"recipe-{step}*"))
-                    if r != run_dir and (r.name == f"recipe-{step}" or r.name.startswith(f"recipe-{step}-without-"))]
+        own_threads = _threads_of(run_dir)
+        threads = threads if own_threads is None else own_threads
+        others = [r for r in sorted(run_dir.parent.glob(f"recipe-{step}*"))
+                  if r != run_dir and (r.name == f"recipe-{step}" or r.name.startswith(f"recipe-{step}-without-"))]
+        others.sort(key=lambda r: threads is not None and _threads_of(r) != threads)  # stable: same threads first
+        siblings = [_phase_rates(r) for r in others]
         done_model = (run_dir / "model.pt").exists()
         total = sum(e for _, e in phases) * per_epoch
         done_frames, where, rate = 0, "", None
